@@ -1,0 +1,19 @@
+# The two commands of the README. Both install what they need on a fresh machine.
+PYTHON ?= python
+# The CPU build of torch lies on the local disk; a bare `pip install torch` would pull a CUDA build.
+TORCH_SPEC ?= torch==2.13.0
+
+.PHONY: install test mini smoke bench
+
+install:
+	$(PYTHON) -m pip install -q $(TORCH_SPEC)
+	$(PYTHON) -m pip install -q -e '.[test,plot]'
+
+test: install
+	OMP_NUM_THREADS=2 $(PYTHON) -m pytest -q tests
+
+mini: install
+	OMP_NUM_THREADS=2 $(PYTHON) -m distill.pipeline --recipe mini --out runs/mini
+
+smoke: install
+	OMP_NUM_THREADS=2 $(PYTHON) -m distill.pipeline --recipe smoke --out runs/smoke
