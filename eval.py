@@ -1,0 +1,80 @@
+"""Evaluation entry point (GPT-Driver nuScenes planning protocol).
+
+  python eval.py score    --pred PRED.pkl --gt DIR/gt --out metrics.json
+  python eval.py score    --baseline constant_velocity --data DIR --out metrics.json
+  python eval.py compare  --pred teacher=T.pkl --pred gkd=G.pkl --gt DIR/gt [--out rows.json]
+  python eval.py generate --checkpoint CKPT --data DIR --split val --out DIR [--max-new-tokens 512]
+  python eval.py figure   --data DIR (--token TOKEN | --auto turn) --pred NAME=PRED.pkl ... --out fig.png
+"""
+from __future__ import annotations
+
+import argparse
+
+
+def _generate(args):
+    from distill.evaluate import main as evaluate_main  # the model side lives in distill
+
+    return evaluate_main(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from planning_eval.baselines import BASELINES
+    from planning_eval.figures import FRAME_KINDS
+
+    p = argparse.ArgumentParser(prog="eval.py", description=__doc__.split("\n")[0])
+    sub = p.add_subparsers(dest="command", required=True)
+    methods = ("box_overlap", "occupancy_vehicle", "occupancy_vehicle_pedestrian")
+
+    s = sub.add_parser("score", help="score a prediction pickle (or a baseline) against eval_share ground truth")
+    src = s.add_mutually_exclusive_group(required=True)
+    src.add_argument("--pred", help="pickle {token or token_trajectory: (6,2)}")
+    src.add_argument("--baseline", choices=sorted(BASELINES))
+    s.add_argument("--data", help="dataset folder (records for --baseline; DIR/gt when --gt is absent)")
+    s.add_argument("--gt", help="eval_share gt/ folder")
+    s.add_argument("--out", help="metrics JSON to write")
+    s.add_argument("--name", help="row name in the table")
+    s.add_argument("--collision-method", choices=methods)
+    s.set_defaults(handler="score")
+
+    c = sub.add_parser("compare", help="score several prediction pickles on the same frames")
+    c.add_argument("--pred", action="append", required=True, metavar="NAME=PRED.pkl")
+    c.add_argument("--data")
+    c.add_argument("--gt")
+    c.add_argument("--out")
+    c.add_argument("--collision-method", choices=methods)
+    c.set_defaults(handler="compare")
+
+    g = sub.add_parser("generate", help="greedy answers of a checkpoint on a split (distill.evaluate)")
+    g.add_argument("--checkpoint", required=True)
+    g.add_argument("--data", required=True)
+    g.add_argument("--split", default="val")
+    g.add_argument("--out", required=True)
+    g.add_argument("--max-new-tokens", type=int, default=512)
+    g.add_argument("--batch-size", type=int, default=16)
+    g.add_argument("--limit", type=int, default=None)
+    g.add_argument("--device", default=None, help="cuda / cpu (default: cuda when available)")
+    g.set_defaults(handler="generate")
+
+    f = sub.add_parser("figure", help="qualitative plot of one frame: GT vs each model")
+    f.add_argument("--data", required=True)
+    which = f.add_mutually_exclusive_group(required=True)
+    which.add_argument("--token")
+    which.add_argument("--auto", choices=FRAME_KINDS, help="pick a hard frame of this kind")
+    f.add_argument("--split", default="val", help="split searched by --auto")
+    f.add_argument("--pred", action="append", default=[], metavar="NAME=PRED.pkl")
+    f.add_argument("--out", required=True)
+    f.set_defaults(handler="figure")
+    return p
+
+
+def main(argv=None):
+    args = build_parser().parse_args(argv)
+    if args.handler == "generate":
+        return _generate(args)
+    from planning_eval import commands
+
+    return {"score": commands.score_command, "compare": commands.compare_command, "figure": commands.figure_command}[args.handler](args)
+
+
+if __name__ == "__main__":
+    main()
