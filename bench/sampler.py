@@ -1,0 +1,224 @@
+"""Sampler benchmark (benchmarks.md S1-S6 and G1): rollout.generate vs HF generate, side by side.
+
+    python bench/sampler.py                                  # CPU, reference tiny model
+    python bench/sampler.py --device cuda --preset qwen3-1.7b-shape --dtype bfloat16 --cuda-graph
+
+Figures (same process, same weights, same prompts: 8 ragged left-padded prompts of 16-96 tokens):
+  S1  greedy tokens identical to HF generate (64 new tokens)            target: every row
+  S2  tokens/s ours / HF generate (eager and sdpa, default cache), B 8, 128 new   >= 1.5x CPU, 3x GPU
+  S3  tokens/s ours at batch 8 / batch 1 (128 new)                      >= 4x
+  S4  batch rows vs each prompt alone: greedy tokens, max |logprob diff|   same; <= 1e-4
+  S5  time per token at 512 new / at 32 new (batch 8)                   <= 1.5
+  S6  max |sampler logprob - teacher-forced logprob| (temperature 0.9)  <= 1e-4
+  BW  decode step time at context ~C and the achieved memory bandwidth
+      (weight bytes + KV bytes read per step) / step time; on a GPU with a known peak, the
+      utilisation (G1: >= 50% at batch 8 and 64, context ~1.3k).
+Timings are the best of --repeats runs after one warm-up. Prints a table, then one JSON line.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from distill.checkpoint_io import hf_name  # noqa: E402
+from distill.model import CausalLM, Qwen3Config  # noqa: E402
+from rollout import generate  # noqa: E402
+
+PRESETS = {
+    "tiny": dict(vocab_size=8192, hidden_size=256, intermediate_size=768, num_hidden_layers=4,
+                 num_attention_heads=4, num_key_value_heads=2, head_dim=64, tie_word_embeddings=True),
+    "qwen3-1.7b-shape": dict(vocab_size=151936, hidden_size=2048, intermediate_size=6144, num_hidden_layers=28,
+                             num_attention_heads=16, num_key_value_heads=8, head_dim=128, tie_word_embeddings=True),
+}
+PEAK_GBPS = {"H100": 3350.0, "H200": 4800.0}
+
+
+def sync(device):
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def best_times(fns, device, repeats):
+    """{name: best wall time} over ``repeats`` rounds; the functions run interleaved round by
+    round, so a load spike on a shared machine hits every contender alike."""
+    for fn in fns.values():
+        fn()  # warm-up
+    best = {k: float("inf") for k in fns}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            sync(device)
+            t0 = time.perf_counter()
+            fn()
+            sync(device)
+            best[k] = min(best[k], time.perf_counter() - t0)
+    return best
+
+
+def best_time(fn, device, repeats):
+    return best_times({"f": fn}, device, repeats)["f"]
+
+
+def ragged_prompts(n, lo, hi, vocab, seed):
+    g = torch.Generator().manual_seed(seed)
+    lens = torch.randint(lo, hi + 1, (n,), generator=g).tolist()
+    lens[0], lens[-1] = lo, hi
+    return [torch.randint(1, vocab, (k,), generator=g).tolist() for k in lens]
+
+
+def left_pad(prompts, device):
+    P = max(map(len, prompts))
+    ids = torch.zeros(len(prompts), P, dtype=torch.long)
+    mask = torch.zeros_like(ids)
+    for i, p in enumerate(prompts):
+        ids[i, P - len(p):], mask[i, P - len(p):] = torch.tensor(p), 1
+    return ids.to(device), mask.to(device)
+
+
+def build_hf(model, attn, dtype, device):
+    import transformers
+
+    cfg = transformers.Qwen3Config(**{k: v for k, v in model.config.to_hf_dict().items()
+                                      if k not in ("architectures", "model_type", "dtype", "torch_dtype")})
+    cfg._attn_implementation = attn
+    with torch.device(device):
+        hf = transformers.Qwen3ForCausalLM(cfg).to(dtype).eval()
+    state = {hf_name(k): v for k, v in model.state_dict().items()}
+    if model.lm_head is None:
+        state["lm_head.weight"] = model.embed_tokens.weight
+    hf.load_state_dict(state, strict=True)
+    return hf
+
+
+def hf_generate(hf, prompts, new_tokens, device):
+    ids, mask = left_pad(prompts, device)
+    with torch.inference_mode():
+        return hf.generate(ids, attention_mask=mask, max_new_tokens=new_tokens, min_new_tokens=new_tokens,
+                           do_sample=False, eos_token_id=None, pad_token_id=0, top_k=None, top_p=None,
+                           temperature=None)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--preset", default="tiny", choices=sorted(PRESETS))
+    ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16", "float16"])
+    ap.add_argument("--cuda-graph", action="store_true", help="use the CUDA-graph decode step (CUDA only)")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--bw-batches", default=None, help="comma list; default 8 on CPU, 8,64 on CUDA")
+    ap.add_argument("--bw-context", type=int, default=1300)
+    ap.add_argument("--bw-new", type=int, default=32)
+    ap.add_argument("--peak-gbps", type=float, default=None, help="peak memory bandwidth for utilisation")
+    ap.add_argument("--skip-hf", action="store_true")
+    args = ap.parse_args()
+
+    device = torch.device(args.device)
+    dtype = getattr(torch, args.dtype)
+    torch.manual_seed(0)
+    cfg = Qwen3Config(**PRESETS[args.preset], rope_theta=1e6, initializer_range=0.1)
+    with torch.device(device):
+        model = CausalLM(cfg, seed=0)
+    model = model.to(dtype).eval()
+    vocab, graph = cfg.vocab_size, args.cuda_graph
+    prompts8 = ragged_prompts(8, 16, 96, vocab, seed=0)
+
+    def ours(ps, n):
+        return generate(model, ps, max_new_tokens=n, temperature=0, cuda_graph=graph)
+
+    rows, res = [], {"bench": "sampler", "device": torch.cuda.get_device_name(device) if device.type == "cuda"
+                     else "cpu", "preset": args.preset, "dtype": args.dtype, "cuda_graph": graph,
+                     "threads": torch.get_num_threads()}
+
+    # ---- S1 / S2 / S3: vs HF generate, batch scaling (all timed interleaved) --------------------
+    fns = {"ours8": lambda: ours(prompts8, 128), "ours1": lambda: ours(prompts8[-1:], 128)}
+    if not args.skip_hf:
+        hf_eager = build_hf(model, "eager", dtype, device)
+        hf_sdpa = build_hf(model, "sdpa", dtype, device)
+        mine = ours(prompts8, 64)
+        ref = hf_generate(hf_eager, prompts8, 64, device)
+        res["S1_identical_rows"] = int((mine.tokens == ref).all(dim=1).sum())
+        rows.append(("S1 greedy rows identical to HF (64 new)", f"{res['S1_identical_rows']}/8", "8/8"))
+        fns["hf_eager"] = lambda: hf_generate(hf_eager, prompts8, 128, device)
+        fns["hf_sdpa"] = lambda: hf_generate(hf_sdpa, prompts8, 128, device)
+    t = best_times(fns, device, args.repeats)
+    res["S2_ours_tok_s"] = 8 * 128 / t["ours8"]
+    if not args.skip_hf:
+        for attn in ("eager", "sdpa"):
+            res[f"S2_hf_{attn}_tok_s"] = 8 * 128 / t[f"hf_{attn}"]
+            res[f"S2_ratio_{attn}"] = res["S2_ours_tok_s"] / res[f"S2_hf_{attn}_tok_s"]
+        del hf_eager, hf_sdpa, fns
+        rows.append(("S2 tok/s ours / HF eager (B8, 128 new)",
+                     f"{res['S2_ours_tok_s']:.0f} / {res['S2_hf_eager_tok_s']:.0f} = {res['S2_ratio_eager']:.2f}x",
+                     ">= 1.5x CPU, 3x GPU"))
+        rows.append(("S2 tok/s ours / HF sdpa", f"{res['S2_ratio_sdpa']:.2f}x", "(info)"))
+    res["S3_tok_s_b1"] = 128 / t["ours1"]
+    res["S3_ratio"] = res["S2_ours_tok_s"] / res["S3_tok_s_b1"]
+    rows.append(("S3 tok/s batch 8 / batch 1", f"{res['S3_ratio']:.2f}x", ">= 4x"))
+
+    # ---- S4: batch invariance -------------------------------------------------------------------
+    batch = ours(prompts8, 64)
+    same, err = 0, 0.0
+    for b, p in enumerate(prompts8):
+        alone = ours([p], 64)
+        same += batch.completions[b] == alone.completions[0]
+        err = max(err, (batch.logprobs[b, -64:] - alone.logprobs[0, -64:]).abs().max().item())
+    res["S4_identical_rows"], res["S4_max_logprob_err"] = same, err
+    rows.append(("S4 rows equal to prompt alone; max |dlogp|", f"{same}/8; {err:.1e}", "8/8; <= 1e-4"))
+
+    # ---- S5: cost per token vs length ----------------------------------------------------------
+    t = best_times({32: lambda: ours(prompts8, 32), 512: lambda: ours(prompts8, 512)}, device, args.repeats)
+    t32, t512 = t[32] / 32, t[512] / 512
+    res["S5_ms_per_step_32"], res["S5_ms_per_step_512"] = 1e3 * t32, 1e3 * t512
+    res["S5_ratio"] = t512 / t32
+    rows.append(("S5 time/token 512 new / 32 new", f"{t512 * 1e3:.2f} / {t32 * 1e3:.2f} ms = {res['S5_ratio']:.2f}",
+                 "<= 1.5"))
+
+    # ---- S6: sampler logprobs vs teacher forcing -------------------------------------------------
+    r = generate(model, prompts8, max_new_tokens=64, temperature=0.9, seed=0, cuda_graph=graph)
+    with torch.inference_mode():
+        logits = model(r.tokens, attention_mask=r.attention_mask).float()[:, :-1] / 0.9
+    tf = torch.log_softmax(logits, -1).gather(-1, r.tokens[:, 1:, None])[..., 0]
+    m = r.completion_mask[:, 1:]
+    res["S6_max_err"] = (tf[m] - r.logprobs[:, 1:][m]).abs().max().item()
+    rows.append(("S6 max |logprob - teacher-forced| (T=0.9)", f"{res['S6_max_err']:.1e}", "<= 1e-4 (fp32)"))
+
+    # ---- BW / G1: achieved memory bandwidth at long context -------------------------------------
+    batches = [int(b) for b in (args.bw_batches or ("8,64" if device.type == "cuda" else "8")).split(",")]
+    elt = torch.finfo(dtype).bits // 8
+    weight_bytes = model.num_parameters() * elt
+    if model.lm_head is not None:
+        weight_bytes -= model.embed_tokens.weight.numel() * elt  # the untied embedding is gathered, not read
+    kv_per_token = 2 * cfg.num_hidden_layers * cfg.num_key_value_heads * cfg.head_dim * elt
+    peak = args.peak_gbps or next((v for k, v in PEAK_GBPS.items() if k in res["device"]), None)
+    n_new = args.bw_new
+    for B in batches:
+        ps = [torch.randint(1, vocab, (args.bw_context,), generator=torch.Generator().manual_seed(b)).tolist()
+              for b in range(B)]
+        t = best_times({"full": lambda: ours(ps, n_new + 1), "prefill": lambda: ours(ps, 1)}, device, args.repeats)
+        step = (t["full"] - t["prefill"]) / n_new
+        ctx = args.bw_context + n_new / 2
+        gbps = (weight_bytes + kv_per_token * B * ctx) / step / 1e9
+        res[f"BW_b{B}_step_ms"], res[f"BW_b{B}_GBps"] = 1e3 * step, gbps
+        util = f", {100 * gbps / peak:.0f}% of {peak:.0f}" if peak else ""
+        if peak:
+            res[f"BW_b{B}_util"] = gbps / peak
+        rows.append((f"BW decode step B{B} ctx~{args.bw_context}", f"{step * 1e3:.2f} ms, {gbps:.1f} GB/s{util}",
+                     ">= 50% (G1, GPU)"))
+
+    w = max(len(r[0]) for r in rows)
+    print(f"sampler benchmark: {res['device']}, preset {args.preset}, {args.dtype}, threads {res['threads']}, "
+          f"cuda_graph={graph}")
+    print(f"{'figure':<{w}}  {'value':<36}  target")
+    for name, val, target in rows:
+        print(f"{name:<{w}}  {val:<36}  {target}")
+    print(json.dumps({k: (round(v, 6) if isinstance(v, float) else v) for k, v in res.items()}))
+
+
+if __name__ == "__main__":
+    main()

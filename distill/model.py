@@ -1,0 +1,452 @@
+"""A from-scratch Qwen3 decoder (``Qwen3ForCausalLM``-compatible) for training and cached decoding.
+
+Architecture (one block, x of shape (B, T, H); HF Qwen3 conventions throughout):
+
+    h = x + o_proj(Attn(RoPE(q_norm(q_proj(n1(x)))), RoPE(k_norm(k_proj(n1(x)))), v_proj(n1(x))))
+    y = h + down_proj(silu(gate_proj(n2(h))) * up_proj(n2(h)))
+
+with n1/n2 = RMSNorm(x) = w * x / sqrt(mean(x^2) + eps) (normalised in fp32, cast back, then scaled),
+q_norm/k_norm RMSNorms over head_dim applied per head before RoPE, grouped-query attention
+(num_attention_heads / num_key_value_heads query heads share one K/V head), RoPE with
+inv_freq_i = theta^(-2i/D) in the rotate_half layout (first half / second half of head_dim), and a
+final RMSNorm followed by the LM head (tied to the embedding when ``tie_word_embeddings``).
+
+Contracts (docs/interfaces.md, issue 3):
+  * ``model(input_ids, attention_mask=None, position_ids=None) -> logits (B, T, V)`` in the model dtype.
+    With an attention_mask (1 = real token) and no position_ids, positions are cumsum(mask) - 1,
+    clamped at 0, so left padding works; pad keys are masked out of every query.
+  * ``model.hidden_states(...) -> (B, T, H)`` after the final norm; ``model.lm_head_weight -> (V, H)``.
+  * ``model.forward_cached(input_ids, position_ids, cache, last_only=False)`` (= ``model(input_ids,
+    position_ids=..., cache=cache, last_only=...)``) implements the cached decoding contract
+    documented in ``rollout/sampler.py`` (each attention layer calls ``cache.update(layer_idx, k, v)``
+    and attends with the keys, values and mask it returns); ``model.kv_layout()`` sizes the cache.
+  * ``model(..., return_hidden=True)`` = ``model.hidden_states(...)`` through ``__call__`` (so FSDP2
+    root hooks fire).
+  * ``model.layers`` holds the decoder blocks (the FSDP units); ``model.gradient_checkpointing = True``
+    recomputes each block in backward (torch.utils.checkpoint, non-reentrant).
+
+Deliberate deviations from HF:
+  1. Every query may always attend to its own position, so a row (or query) that is pure padding
+     yields finite garbage instead of NaN; real tokens are unaffected.
+  2. Unsupported options (sliding window, rope scaling, non-SiLU activations, attention dropout)
+     raise ``ValueError`` instead of being approximated.
+  3. Decoding speed-ups, same math: a one-token GQA step folds each KV head's query group into the
+     query axis (no K/V repeat); on CPU the cached path multiplies by transposed weight copies
+     kept in the rollout cache's ``scratch`` (one rollout's lifetime), as MKL's skinny x @ W^T is
+     ~1.7x slower.
+  4. fp32 RMSNorm uses the fused F.rms_norm; other dtypes normalise in fp32 and cast back before
+     the weight, as HF does.
+Checkpoint reading/writing (HF directory layout, safetensors) lives in ``distill/checkpoint_io.py``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+from torch.utils.checkpoint import checkpoint
+
+__all__ = ["Qwen3Config", "CausalLM", "RMSNorm"]
+
+# Fields that are informational in an HF config.json and carry no math we must honour.
+_IGNORED_HF_KEYS = {
+    "architectures", "model_type", "transformers_version", "use_cache", "torch_dtype", "dtype",
+    "layer_types", "rope_scaling", "rope_parameters", "sliding_window", "auto_map",
+    "output_attentions", "output_hidden_states", "return_dict", "tokenizer_class", "_name_or_path",
+    "id2label", "label2id", "problem_type", "chunk_size_feed_forward", "is_encoder_decoder",
+}
+
+
+@dataclasses.dataclass
+class Qwen3Config:
+    """Qwen3 hyper-parameters under their HF field names (defaults: Qwen3-8B-like)."""
+
+    vocab_size: int = 151936
+    hidden_size: int = 4096
+    intermediate_size: int = 12288
+    num_hidden_layers: int = 36
+    num_attention_heads: int = 32
+    num_key_value_heads: int = 8
+    head_dim: int = 128
+    hidden_act: str = "silu"
+    max_position_embeddings: int = 40960
+    initializer_range: float = 0.02
+    rms_norm_eps: float = 1e-6
+    rope_theta: float = 1_000_000.0
+    tie_word_embeddings: bool = False
+    attention_bias: bool = False
+    attention_dropout: float = 0.0
+    use_sliding_window: bool = False
+    max_window_layers: int = 36
+    bos_token_id: int | None = None
+    eos_token_id: int | list[int] | None = None
+    pad_token_id: int | None = None
+    torch_dtype: str = "float32"
+
+    def __post_init__(self) -> None:
+        for name in ("vocab_size", "hidden_size", "intermediate_size", "num_hidden_layers",
+                     "num_attention_heads", "num_key_value_heads", "head_dim"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
+                raise ValueError(f"Qwen3Config.{name} must be a positive int, got {value!r}")
+        if self.num_attention_heads % self.num_key_value_heads:
+            raise ValueError(
+                f"Qwen3Config.num_attention_heads ({self.num_attention_heads}) must be a multiple of "
+                f"num_key_value_heads ({self.num_key_value_heads})")
+        if self.head_dim % 2:
+            raise ValueError(f"Qwen3Config.head_dim must be even for RoPE, got {self.head_dim}")
+        if self.hidden_act != "silu":
+            raise ValueError(f"Qwen3Config.hidden_act={self.hidden_act!r} is not supported (only 'silu')")
+        if self.use_sliding_window:
+            raise ValueError("Qwen3Config.use_sliding_window=True is not supported (full attention only)")
+        if self.attention_dropout:
+            raise ValueError(f"Qwen3Config.attention_dropout={self.attention_dropout} is not supported (only 0)")
+        if not self.rope_theta > 0:
+            raise ValueError(f"Qwen3Config.rope_theta must be > 0, got {self.rope_theta}")
+
+    # ---- HF config.json <-> dataclass ---------------------------------------------------------
+    @classmethod
+    def from_hf_dict(cls, d: dict[str, Any]) -> "Qwen3Config":
+        """Build from an HF Qwen3 config dict (transformers 4.5x ``rope_theta``/``rope_scaling`` or
+        5.x ``rope_parameters`` style). Raises ValueError for other architectures or options whose
+        math this implementation does not have."""
+        if not isinstance(d, dict):
+            raise ValueError(f"config must be a dict, got {type(d).__name__}")
+        model_type = d.get("model_type")
+        if model_type != "qwen3":
+            raise ValueError(f"config model_type must be 'qwen3', got {model_type!r}")
+        archs = d.get("architectures")
+        if archs is not None and "Qwen3ForCausalLM" not in archs:
+            raise ValueError(f"config architectures must include 'Qwen3ForCausalLM', got {archs!r}")
+        if d.get("quantization_config") is not None:
+            raise ValueError("config quantization_config is set: quantized checkpoints are not supported")
+        rope_theta = d.get("rope_theta")
+        rope_params = d.get("rope_parameters")
+        if rope_params is not None:
+            rope_type = rope_params.get("rope_type", rope_params.get("type", "default"))
+            if rope_type != "default":
+                raise ValueError(f"config rope_parameters.rope_type={rope_type!r} is not supported (only 'default')")
+            rope_theta = rope_params.get("rope_theta", rope_theta)
+        if d.get("rope_scaling") is not None:
+            raise ValueError(f"config rope_scaling={d['rope_scaling']!r} is not supported (must be null)")
+        layer_types = d.get("layer_types")
+        if layer_types is not None and any(t != "full_attention" for t in layer_types):
+            raise ValueError(f"config layer_types must all be 'full_attention', got {sorted(set(layer_types))}")
+        fields = {f.name for f in dataclasses.fields(cls)}
+        kwargs = {k: v for k, v in d.items() if k in fields}
+        if rope_theta is not None:
+            kwargs["rope_theta"] = float(rope_theta)
+        if kwargs.get("head_dim") is None:
+            kwargs["head_dim"] = d["hidden_size"] // d["num_attention_heads"]
+        if kwargs.get("num_key_value_heads") is None:
+            kwargs["num_key_value_heads"] = d["num_attention_heads"]
+        dtype = d.get("dtype") or d.get("torch_dtype") or "float32"
+        kwargs["torch_dtype"] = str(dtype).replace("torch.", "")
+        if kwargs.get("max_window_layers") is None:
+            kwargs.pop("max_window_layers", None)
+        return cls(**kwargs)
+
+    @classmethod
+    def from_json(cls, path: str | os.PathLike) -> "Qwen3Config":
+        """Read a config.json (or a directory holding one)."""
+        path = os.fspath(path)
+        if os.path.isdir(path):
+            path = os.path.join(path, "config.json")
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"config file not found: {path}")
+        with open(path) as f:
+            try:
+                d = json.load(f)
+            except json.JSONDecodeError as e:
+                raise ValueError(f"{path} is not valid JSON: {e}") from None
+        return cls.from_hf_dict(d)
+
+    def to_hf_dict(self) -> dict[str, Any]:
+        """The config.json that ``transformers`` (4.51+ and 5.x) loads as a Qwen3ForCausalLM."""
+        d = dataclasses.asdict(self)
+        d.update({
+            "architectures": ["Qwen3ForCausalLM"],
+            "model_type": "qwen3",
+            "dtype": self.torch_dtype,
+            "rope_scaling": None,
+            "rope_parameters": {"rope_type": "default", "rope_theta": self.rope_theta},
+            "sliding_window": None,
+            "layer_types": ["full_attention"] * self.num_hidden_layers,
+            "use_cache": True,
+        })
+        return dict(sorted(d.items()))
+
+
+class RMSNorm(nn.Module):
+    """w * x / sqrt(mean(x^2) + eps) over the last dim; normalised in fp32 like HF."""
+
+    def __init__(self, dim: int, eps: float) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(torch.ones(dim))
+        self.eps = eps
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dtype == torch.float32 and self.weight.dtype == torch.float32:
+            return F.rms_norm(x, self.weight.shape, self.weight, self.eps)  # fused; same math in fp32
+        return self.weight * F.rms_norm(x.float(), self.weight.shape, None, self.eps).to(x.dtype)
+
+
+def _rotate_half(x: torch.Tensor) -> torch.Tensor:
+    x1, x2 = x.chunk(2, dim=-1)
+    return torch.cat((-x2, x1), dim=-1)
+
+
+def _decode_linear(lin: nn.Linear, x: torch.Tensor, scratch: dict | None) -> torch.Tensor:
+    """``lin(x)`` on the cached (decoding) path. On CPU, x is multiplied by a contiguous
+    transposed copy of the weight, x @ W_t: MKL runs x @ W^T with a few rows ~1.7x slower (whole
+    tiny model at batch 8: 2.0 vs 1.2 ms per step). The copy lives in the rollout cache's
+    ``scratch`` dict, i.e. for one rollout, during which the weights cannot change; the next
+    rollout (after an optimizer step) builds fresh copies."""
+    w = lin.weight
+    if scratch is None or w.device.type != "cpu" or torch.is_grad_enabled():
+        return lin(x)
+    w_t = scratch.get(id(lin))
+    if w_t is None:
+        w_t = scratch[id(lin)] = w.detach().t().contiguous()  # (in, out)
+    y = x @ w_t
+    return y if lin.bias is None else y + lin.bias
+
+
+class Attention(nn.Module):
+    """Grouped-query self-attention with per-head q/k RMSNorm and RoPE."""
+
+    def __init__(self, cfg: Qwen3Config, layer_idx: int) -> None:
+        super().__init__()
+        self.layer_idx = layer_idx
+        self.n_heads, self.n_kv, self.head_dim = cfg.num_attention_heads, cfg.num_key_value_heads, cfg.head_dim
+        bias = cfg.attention_bias
+        self.q_proj = nn.Linear(cfg.hidden_size, self.n_heads * self.head_dim, bias=bias)
+        self.k_proj = nn.Linear(cfg.hidden_size, self.n_kv * self.head_dim, bias=bias)
+        self.v_proj = nn.Linear(cfg.hidden_size, self.n_kv * self.head_dim, bias=bias)
+        self.o_proj = nn.Linear(self.n_heads * self.head_dim, cfg.hidden_size, bias=bias)
+        self.q_norm = RMSNorm(self.head_dim, cfg.rms_norm_eps)
+        self.k_norm = RMSNorm(self.head_dim, cfg.rms_norm_eps)
+
+    def forward(self, x, cos, sin, mask, cache=None):
+        B, T, _ = x.shape
+        scratch = getattr(cache, "scratch", None)
+        q, k, v = (_decode_linear(self.q_proj, x, scratch), _decode_linear(self.k_proj, x, scratch),
+                   _decode_linear(self.v_proj, x, scratch))
+        q = self.q_norm(q.view(B, T, self.n_heads, self.head_dim)).transpose(1, 2)  # (B, Hq, T, D)
+        k = self.k_norm(k.view(B, T, self.n_kv, self.head_dim)).transpose(1, 2)  # (B, Hkv, T, D)
+        v = v.reshape(B, T, self.n_kv, self.head_dim).transpose(1, 2)  # (B, Hkv, T, D)
+        q = q * cos + _rotate_half(q) * sin
+        k = k * cos + _rotate_half(k) * sin
+        if cache is not None:
+            k, v, mask = cache.update(self.layer_idx, k, v)  # (B, Hkv, S, D), mask (B, 1, T, S)
+        gqa = self.n_heads != self.n_kv
+        if T == 1 and gqa and mask is not None:
+            # Decoding: fold each KV head's query group into the query-length axis, so K/V are
+            # read once per KV head with no repeat (query head h uses KV head h // group).
+            qg = q.reshape(B, self.n_kv, self.n_heads // self.n_kv, self.head_dim)  # (B, Hkv, G, D)
+            y = F.scaled_dot_product_attention(qg, k, v, attn_mask=mask)  # (B, Hkv, G, D)
+            y = y.reshape(B, 1, self.n_heads * self.head_dim)
+        else:
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=mask is None,
+                                               enable_gqa=gqa)  # (B, Hq, T, D)
+            y = y.transpose(1, 2).reshape(B, T, self.n_heads * self.head_dim)
+        return _decode_linear(self.o_proj, y, scratch)
+
+
+class MLP(nn.Module):
+    def __init__(self, cfg: Qwen3Config) -> None:
+        super().__init__()
+        self.gate_proj = nn.Linear(cfg.hidden_size, cfg.intermediate_size, bias=False)
+        self.up_proj = nn.Linear(cfg.hidden_size, cfg.intermediate_size, bias=False)
+        self.down_proj = nn.Linear(cfg.intermediate_size, cfg.hidden_size, bias=False)
+
+    def forward(self, x: torch.Tensor, scratch: dict | None = None) -> torch.Tensor:
+        h = F.silu(_decode_linear(self.gate_proj, x, scratch)) * _decode_linear(self.up_proj, x, scratch)
+        return _decode_linear(self.down_proj, h, scratch)
+
+
+class DecoderLayer(nn.Module):
+    """One pre-norm decoder block (the FSDP / activation-checkpointing unit)."""
+
+    def __init__(self, cfg: Qwen3Config, layer_idx: int) -> None:
+        super().__init__()
+        self.self_attn = Attention(cfg, layer_idx)
+        self.mlp = MLP(cfg)
+        self.input_layernorm = RMSNorm(cfg.hidden_size, cfg.rms_norm_eps)
+        self.post_attention_layernorm = RMSNorm(cfg.hidden_size, cfg.rms_norm_eps)
+
+    def forward(self, x, cos, sin, mask, cache=None):
+        x = x + self.self_attn(self.input_layernorm(x), cos, sin, mask, cache)
+        return x + self.mlp(self.post_attention_layernorm(x), getattr(cache, "scratch", None))
+
+
+class CausalLM(nn.Module):
+    """Qwen3 causal LM. ``CausalLM(config, seed=None)`` builds a randomly initialised model
+    (Linear/Embedding weights ~ N(0, initializer_range), biases 0, norms 1); ``seed`` makes the
+    init reproducible without touching the global RNG."""
+
+    def __init__(self, config: Qwen3Config, *, seed: int | None = None) -> None:
+        super().__init__()
+        if not isinstance(config, Qwen3Config):
+            raise ValueError(f"config must be a Qwen3Config, got {type(config).__name__}")
+        self.config = config
+        self.embed_tokens = nn.Embedding(config.vocab_size, config.hidden_size)
+        self.layers = nn.ModuleList(DecoderLayer(config, i) for i in range(config.num_hidden_layers))
+        self.norm = RMSNorm(config.hidden_size, config.rms_norm_eps)
+        self.lm_head = (None if config.tie_word_embeddings
+                        else nn.Linear(config.hidden_size, config.vocab_size, bias=False))
+        self.gradient_checkpointing = False
+        self.register_buffer("inv_freq", self._inv_freq(), persistent=False)
+        if self.embed_tokens.weight.device.type != "meta":
+            self.init_weights(seed)
+
+    # ---- construction / I/O -------------------------------------------------------------------
+    def _inv_freq(self, device=None) -> torch.Tensor:
+        d = self.config.head_dim
+        exponent = torch.arange(0, d, 2, dtype=torch.int64, device=device).float() / d
+        return 1.0 / (self.config.rope_theta ** exponent)  # (D/2,)
+
+    def _apply(self, fn, *args, **kwargs):
+        # .to(bf16) / .to_empty() would cast or wipe the RoPE frequencies; keep them exact fp32.
+        out = super()._apply(fn, *args, **kwargs)
+        if self.inv_freq.device.type != "meta":
+            self.inv_freq = self._inv_freq(self.inv_freq.device)
+        return out
+
+    @torch.no_grad()
+    def init_weights(self, seed: int | None = None) -> None:
+        gen = None
+        if seed is not None:
+            gen = torch.Generator(device=self.embed_tokens.weight.device).manual_seed(seed)
+        std = self.config.initializer_range
+        for mod in self.modules():
+            if isinstance(mod, (nn.Linear, nn.Embedding)):
+                mod.weight.normal_(0.0, std, generator=gen)
+                if getattr(mod, "bias", None) is not None:
+                    mod.bias.zero_()
+            elif isinstance(mod, RMSNorm):
+                mod.weight.fill_(1.0)
+        self.inv_freq = self._inv_freq(self.embed_tokens.weight.device)
+
+    @classmethod
+    def from_pretrained(cls, path: str | os.PathLike, dtype: torch.dtype = torch.float32,
+                        device: torch.device | str | None = None) -> "CausalLM":
+        """Load an HF Qwen3 directory (config.json + model.safetensors or sharded safetensors with
+        model.safetensors.index.json) without instantiating transformers classes."""
+        from distill.checkpoint_io import check_state_dict, load_hf_checkpoint
+
+        config, state = load_hf_checkpoint(path)
+        with torch.device("meta"):
+            model = cls(config)
+        expected = {k: v.shape for k, v in model.state_dict().items()}
+        check_state_dict(state, expected, tied=config.tie_word_embeddings, source=os.fspath(path))
+        device = torch.device(device) if device is not None else torch.device("cpu")
+        state = {k: state[k].to(device=device, dtype=dtype) for k in expected}
+        model.load_state_dict(state, strict=True, assign=True)
+        model.inv_freq = model._inv_freq(device)
+        model.config = dataclasses.replace(config, torch_dtype=str(dtype).replace("torch.", ""))
+        return model
+
+    def save_pretrained(self, path: str | os.PathLike) -> None:
+        """Write config.json + model.safetensors (HF names; no lm_head.weight when tied), atomically."""
+        from distill.checkpoint_io import save_hf_checkpoint
+
+        dtype = str(self.embed_tokens.weight.dtype).replace("torch.", "")
+        save_hf_checkpoint(path, dataclasses.replace(self.config, torch_dtype=dtype).to_hf_dict(), self.state_dict())
+
+    def num_parameters(self) -> int:
+        """Number of distinct parameters (a tied head counts once)."""
+        return sum(p.numel() for p in self.parameters())
+
+    def kv_layout(self) -> tuple[int, int, int]:
+        """(num_layers, num_kv_heads, head_dim): what a rollout KV cache must hold."""
+        c = self.config
+        return c.num_hidden_layers, c.num_key_value_heads, c.head_dim
+
+    @property
+    def lm_head_weight(self) -> torch.Tensor:
+        return self.embed_tokens.weight if self.lm_head is None else self.lm_head.weight  # (V, H)
+
+    # ---- forward ------------------------------------------------------------------------------
+    def _rope(self, position_ids: torch.Tensor, dtype: torch.dtype):
+        freqs = position_ids[..., None].float() * self.inv_freq  # (B, T, D/2)
+        emb = torch.cat((freqs, freqs), dim=-1)[:, None]  # (B, 1, T, D): broadcast over heads
+        return emb.cos().to(dtype), emb.sin().to(dtype)
+
+    def _check_ids(self, input_ids: torch.Tensor) -> None:
+        if input_ids.dim() != 2 or input_ids.dtype not in (torch.long, torch.int32):
+            raise ValueError(f"input_ids must be an integer (B, T) tensor, got {input_ids.dtype} "
+                             f"{tuple(input_ids.shape)}")
+
+    def _run_layers(self, x, cos, sin, mask, cache=None):
+        for layer in self.layers:
+            if self.gradient_checkpointing and self.training and torch.is_grad_enabled():
+                x = checkpoint(layer, x, cos, sin, mask, use_reentrant=False)
+            else:
+                x = layer(x, cos, sin, mask, cache)
+        return self.norm(x)
+
+    def hidden_states(self, input_ids: torch.Tensor, attention_mask: torch.Tensor | None = None,
+                      position_ids: torch.Tensor | None = None) -> torch.Tensor:
+        """Final-norm hidden states (B, T, H) for input_ids (B, T); see the module docstring."""
+        self._check_ids(input_ids)
+        B, T = input_ids.shape
+        mask = None
+        if attention_mask is not None:
+            if attention_mask.shape != (B, T):
+                raise ValueError(f"attention_mask must have shape {(B, T)}, got {tuple(attention_mask.shape)}")
+            valid = attention_mask.bool()
+            if position_ids is None:
+                position_ids = (valid.long().cumsum(-1) - 1).clamp(min=0)
+            idx = torch.arange(T, device=input_ids.device)
+            causal = idx[None, :] <= idx[:, None]  # (T, T)
+            mask = (causal & valid[:, None, :]) | torch.eye(T, dtype=torch.bool, device=input_ids.device)
+            mask = mask[:, None]  # (B, 1, T, T)
+        elif position_ids is None:
+            position_ids = torch.arange(T, device=input_ids.device).expand(B, T)
+        if position_ids.shape != (B, T):
+            raise ValueError(f"position_ids must have shape {(B, T)}, got {tuple(position_ids.shape)}")
+        x = self.embed_tokens(input_ids)  # (B, T, H)
+        cos, sin = self._rope(position_ids, x.dtype)
+        return self._run_layers(x, cos, sin, mask)
+
+    def forward(self, input_ids: torch.Tensor, attention_mask: torch.Tensor | None = None,
+                position_ids: torch.Tensor | None = None, *, cache=None, last_only: bool = False,
+                return_hidden: bool = False) -> torch.Tensor:
+        """Logits (B, T, V) in the model dtype, or the final-norm hidden states (B, T, H) with
+        ``return_hidden``. With ``cache`` (a rollout KVCache; position_ids required, attention_mask
+        unused: the cache holds key validity) this is the cached decoding step, and ``last_only``
+        keeps the last position only. Going through ``model(...)`` (not the helper methods) lets
+        module hooks such as FSDP2's unshard/reshard fire on the root module too."""
+        if cache is None:
+            h = self.hidden_states(input_ids, attention_mask, position_ids)
+            return h if return_hidden else F.linear(h, self.lm_head_weight)
+        if position_ids is None or position_ids.shape != input_ids.shape:
+            raise ValueError("cached forward needs position_ids with the shape of input_ids")
+        x = self.embed_tokens(input_ids)  # (B, t, H)
+        cos, sin = self._rope(position_ids, x.dtype)
+        for layer in self.layers:
+            x = layer(x, cos, sin, None, cache)
+        if last_only:
+            x = x[:, -1:]  # (B, 1, H)
+        x = self.norm(x)
+        if return_hidden:
+            return x
+        if self.lm_head is not None:
+            return _decode_linear(self.lm_head, x, getattr(cache, "scratch", None))  # (B, t, V)
+        scratch, w = getattr(cache, "scratch", None), self.embed_tokens.weight
+        if scratch is None or w.device.type != "cpu" or torch.is_grad_enabled():
+            return F.linear(x, w)  # (B, t, V)
+        if "tied_head_t" not in scratch:
+            scratch["tied_head_t"] = w.detach().t().contiguous()  # (H, V); see _decode_linear
+        return x @ scratch["tied_head_t"]  # (B, t, V)
+
+    def forward_cached(self, input_ids: torch.Tensor, position_ids: torch.Tensor, cache,
+                       last_only: bool = False) -> torch.Tensor:
+        """The rollout decoding contract (rollout/sampler.py): input_ids (B, t) at position_ids
+        (B, t) against ``cache``; logits (B, t, V), or (B, 1, V) when ``last_only``."""
+        return self(input_ids, position_ids=position_ids, cache=cache, last_only=last_only)

@@ -1,0 +1,296 @@
+"""rollout.generate: HF greedy parity (S1), batch invariance (S4), teacher-forced logprobs (S6),
+EOS/masks, seeding, and the sampling distributions (exact enumeration + chi-square on fakes)."""
+import ast
+import math
+import pathlib
+
+import pytest
+import torch
+
+import rollout
+from distill.model import CausalLM, Qwen3Config
+from rollout import KVCache, generate
+
+VOCAB = 384
+
+
+def tiny_model(seed=0, tied=True, kv=2):
+    cfg = Qwen3Config(vocab_size=VOCAB, hidden_size=64, intermediate_size=96, num_hidden_layers=2,
+                      num_attention_heads=4, num_key_value_heads=kv, head_dim=16, rope_theta=10000.0,
+                      tie_word_embeddings=tied, initializer_range=0.2, max_window_layers=2)
+    return CausalLM(cfg, seed=seed).eval()
+
+
+def ragged_prompts(n=8, lo=16, hi=96, seed=0, vocab=VOCAB):
+    g = torch.Generator().manual_seed(seed)
+    lens = torch.randint(lo, hi + 1, (n,), generator=g).tolist()
+    lens[0], lens[-1] = lo, hi
+    return [torch.randint(0, vocab, (n_,), generator=g).tolist() for n_ in lens]
+
+
+def teacher_forced_logits(model, r):
+    with torch.no_grad():
+        logits = model(r.tokens, attention_mask=r.attention_mask).float()  # (B, T, V)
+    return logits[:, :-1], r.tokens[:, 1:], r.completion_mask[:, 1:]  # row t predicts token t+1
+
+
+def test_greedy_matches_hf_generate(tmp_path):
+    transformers = pytest.importorskip("transformers")
+    model = tiny_model(seed=1, tied=False)
+    model.save_pretrained(tmp_path)
+    hf = transformers.AutoModelForCausalLM.from_pretrained(tmp_path, dtype=torch.float32,
+                                                           attn_implementation="eager").eval()
+    prompts = ragged_prompts(seed=1)
+    r = generate(model, prompts, max_new_tokens=64, temperature=0, pad_token_id=0)
+    P = max(map(len, prompts))
+    ids = torch.zeros(len(prompts), P, dtype=torch.long)
+    mask = torch.zeros_like(ids)
+    for i, p in enumerate(prompts):
+        ids[i, P - len(p):], mask[i, P - len(p):] = torch.tensor(p), 1
+    with torch.no_grad():
+        ref = hf.generate(ids, attention_mask=mask, max_new_tokens=64, min_new_tokens=64, do_sample=False,
+                          eos_token_id=None, pad_token_id=0, top_k=None, top_p=None, temperature=None)
+    assert r.tokens.shape == ref.shape == (8, P + 64)
+    assert torch.equal(r.tokens, ref)
+    assert torch.equal(r.prompt_mask[:, :P], mask.bool()) and not r.prompt_mask[:, P:].any()
+    assert r.completion_mask[:, P:].all() and not r.completion_mask[:, :P].any()
+    assert [len(c) for c in r.completions] == [64] * 8 and not r.finished.any()
+
+
+@pytest.mark.parametrize("kv", [1, 2, 4])
+def test_batch_invariance(kv):
+    model = tiny_model(seed=2, kv=kv)
+    prompts = ragged_prompts(n=4, lo=5, hi=40, seed=2)
+    batch = generate(model, prompts, max_new_tokens=24, temperature=0)
+    for b, p in enumerate(prompts):
+        alone = generate(model, [p], max_new_tokens=24, temperature=0)
+        assert batch.completions[b] == alone.completions[0]
+        torch.testing.assert_close(batch.logprobs[b, -24:], alone.logprobs[0, -24:], atol=1e-4, rtol=0)
+
+
+@pytest.mark.parametrize("temperature,top_k,top_p", [(1.0, 0, 1.0), (0.7, 0, 1.0), (1.3, 20, 0.9), (0.0, 0, 1.0)])
+def test_logprobs_match_teacher_forced(temperature, top_k, top_p):
+    model = tiny_model(seed=3)
+    r = generate(model, ragged_prompts(n=5, lo=3, hi=30, seed=3), max_new_tokens=20, temperature=temperature,
+                 top_k=top_k, top_p=top_p, eos_token_ids=(7, 11), seed=0)
+    logits, targets, cmask = teacher_forced_logits(model, r)
+    if temperature == 0:
+        ref_logp = torch.log_softmax(logits.double(), -1)
+        assert torch.equal(logits.argmax(-1)[cmask], targets[cmask])  # greedy = argmax everywhere
+    elif top_k == 0 and top_p == 1.0:
+        ref_logp = torch.log_softmax(logits.double() / temperature, -1)  # independent reference
+    else:
+        ref_logp = rollout.sampling_logprobs(logits.reshape(-1, VOCAB), temperature, top_k, top_p).view_as(logits)
+    ref = ref_logp.gather(-1, targets[..., None])[..., 0].float()
+    got = r.logprobs[:, 1:]
+    torch.testing.assert_close(got[cmask], ref[cmask], atol=1e-4, rtol=0)
+    assert torch.isfinite(got).all() and (got[~cmask] == 0).all()
+
+
+class CounterModel(torch.nn.Module):
+    """Fake model honouring the forward contract: the next token is (last token + 1) % V with
+    fixed logits (margin 4), so every completion is predictable."""
+
+    def __init__(self, vocab=16):
+        super().__init__()
+        self.vocab = vocab
+        self.dummy = torch.nn.Parameter(torch.zeros(()))
+
+    def kv_layout(self):
+        return 1, 1, 1
+
+    def forward_cached(self, input_ids, position_ids, cache, last_only=False):
+        B, t = input_ids.shape
+        kv = torch.zeros(B, 1, t, 1)
+        keys, _, mask = cache.update(0, kv, kv)
+        assert mask.shape == (B, 1, t, keys.shape[2]) and mask.dtype == torch.bool
+        if last_only:
+            input_ids = input_ids[:, -1:]
+        return 4.0 * torch.nn.functional.one_hot((input_ids + 1) % self.vocab, self.vocab).float()
+
+
+def test_eos_masks_and_lengths():
+    model = CounterModel(16)
+    prompts = [[1, 2], [8], [3, 4, 5, 12], [14]]
+    r = generate(model, prompts, max_new_tokens=6, temperature=0, eos_token_ids=(5, 9, 15), pad_token_id=0,
+                 stop_check_interval=1)
+    # row 0: 3,4,5(EOS); row 1: 9(EOS); row 2: 13,14,15(EOS); row 3: 15(EOS) -> longest 3, trimmed
+    assert r.completions == [[3, 4, 5], [9], [13, 14, 15], [15]]
+    assert r.tokens.shape == (4, 4 + 3)
+    assert r.tokens[1].tolist() == [0, 0, 0, 8, 9, 0, 0]
+    assert r.completion_mask.tolist()[1] == [False] * 4 + [True, False, False]
+    assert r.prompt_mask.sum(1).tolist() == [2, 1, 4, 1]
+    assert r.completion_lengths.tolist() == [3, 1, 3, 1] and r.finished.all()
+    expected_lp = math.log(math.exp(4) / (math.exp(4) + 15))
+    torch.testing.assert_close(r.logprobs[r.completion_mask], torch.full((8,), expected_lp))
+    assert (r.logprobs[~r.completion_mask] == 0).all()
+    assert not (r.prompt_mask & r.completion_mask).any()
+
+
+def test_rows_that_never_stop_and_periodic_check():
+    model = CounterModel(16)
+    r = generate(model, [[1], [6]], max_new_tokens=10, temperature=0, eos_token_ids=(3,), stop_check_interval=4)
+    assert r.completions[0] == [2, 3]  # stops at its EOS
+    assert r.completions[1] == [7, 8, 9, 10, 11, 12, 13, 14, 15, 0]  # max_new_tokens, fully supervised
+    assert r.finished.tolist() == [True, False] and r.tokens.shape == (2, 11)
+    assert r.tokens[0, 3:].eq(0).all() and not r.completion_mask[0, 3:].any()
+    # all rows stop early: the loop exits at the next check and trailing pad columns are trimmed
+    r2 = generate(model, [[1], [2]], max_new_tokens=50, temperature=0, eos_token_ids=(3, 4), stop_check_interval=4)
+    assert r2.completions == [[2, 3], [3]] and r2.tokens.shape == (2, 3)
+
+
+def test_seed_reproduces_and_differs():
+    model = tiny_model(seed=4)
+    prompts = ragged_prompts(n=3, lo=4, hi=12, seed=4)
+    a = generate(model, prompts, max_new_tokens=16, seed=123)
+    b = generate(model, prompts, max_new_tokens=16, seed=123)
+    c = generate(model, prompts, max_new_tokens=16, seed=124)
+    assert torch.equal(a.tokens, b.tokens) and torch.equal(a.logprobs, b.logprobs)
+    assert not torch.equal(a.tokens, c.tokens)
+
+
+class FixedLogits(torch.nn.Module):
+    """Fake model: the same logits at every position, whatever the context."""
+
+    def __init__(self, logits):
+        super().__init__()
+        self.register_buffer("logits", torch.as_tensor(logits, dtype=torch.float32))
+        self.dummy = torch.nn.Parameter(torch.zeros(()))
+
+    def kv_layout(self):
+        return 1, 1, 1
+
+    def forward_cached(self, input_ids, position_ids, cache, last_only=False):
+        B, t = input_ids.shape
+        return self.logits.expand(B, 1 if last_only else t, -1)
+
+
+LOGITS = [2.0, 1.5, 0.3, -0.2, 1.0, -1.5]
+
+
+def _expected(temperature, top_k, top_p):
+    """Hand enumeration of the sampling distribution for LOGITS (plain Python, float64)."""
+    x = [v / temperature for v in LOGITS]
+    order = sorted(range(len(x)), key=lambda i: -x[i])
+    keep = set(order[:top_k]) if top_k else set(order)
+    z = sum(math.exp(x[i]) for i in keep)
+    p = {i: math.exp(x[i]) / z for i in keep}
+    nucleus, mass = set(), 0.0
+    for i in [j for j in order if j in keep]:
+        if mass >= top_p:
+            break
+        nucleus.add(i)
+        mass += p[i]
+    z2 = sum(p[i] for i in nucleus)
+    return [p[i] / z2 if i in nucleus else 0.0 for i in range(len(x))]
+
+
+@pytest.mark.parametrize("temperature,top_k,top_p", [(1.0, 0, 1.0), (0.5, 0, 1.0), (2.0, 0, 1.0),
+                                                     (1.0, 3, 1.0), (1.0, 0, 0.7), (1.5, 4, 0.8)])
+def test_sampling_distribution(temperature, top_k, top_p):
+    expected = torch.tensor(_expected(temperature, top_k, top_p), dtype=torch.float64)
+    rows = 3000
+    r = generate(FixedLogits(LOGITS), [[0]] * rows, max_new_tokens=2, temperature=temperature, top_k=top_k,
+                 top_p=top_p, seed=7)
+    toks = r.tokens[:, 1:].reshape(-1)
+    counts = torch.bincount(toks, minlength=len(LOGITS)).double()
+    n = counts.sum()
+    support = expected > 0
+    assert (counts[~support] == 0).all(), "sampled a token outside the top-k/top-p support"
+    chi2 = (((counts - n * expected) ** 2)[support] / (n * expected[support])).sum().item()
+    df = int(support.sum()) - 1
+    assert chi2 < {1: 10.8, 2: 13.8, 3: 16.3, 4: 18.5, 5: 20.5}.get(df, 0.0) or df == 0, (chi2, df)
+    # recorded log-probs are log q exactly
+    torch.testing.assert_close(r.logprobs[:, 1:].reshape(-1).double(), expected.log()[toks], atol=1e-5, rtol=0)
+
+
+def test_kv_cache_mask_rule():
+    cache = KVCache(1, 2, 6, 1, 2, dtype=torch.float32, device="cpu")
+    valid = torch.tensor([[False, True, True], [True, True, True]])
+    cache.open(valid)
+    m = cache._mask[:, 0]
+    assert m.shape == (2, 3, 3)
+    ref = torch.tensor([[[1, 0, 0], [0, 1, 0], [0, 1, 1]], [[1, 0, 0], [1, 1, 0], [1, 1, 1]]], dtype=torch.bool)
+    assert torch.equal(m, ref)
+    k = torch.randn(2, 1, 3, 2)
+    keys, _, _ = cache.update(0, k, k)
+    assert torch.equal(keys, k)
+    cache.open(torch.ones(2, 1, dtype=torch.bool))
+    assert cache._mask.shape == (2, 1, 1, 4) and cache._mask[0, 0, 0].tolist() == [False, True, True, True]
+    with pytest.raises(ValueError, match="overflow"):
+        cache.open(torch.ones(2, 3, dtype=torch.bool))
+
+
+def test_bad_arguments():
+    model = CounterModel()
+    with pytest.raises(ValueError, match="prompts\\[1\\] is empty"):
+        generate(model, [[1], []], max_new_tokens=2)
+    with pytest.raises(ValueError, match="max_new_tokens"):
+        generate(model, [[1]], max_new_tokens=0)
+    with pytest.raises(ValueError, match="temperature"):
+        generate(model, [[1]], max_new_tokens=2, temperature=-1)
+    with pytest.raises(ValueError, match="top_p"):
+        generate(model, [[1]], max_new_tokens=2, top_p=0)
+    with pytest.raises(ValueError, match="cuda_graph"):
+        generate(model, [[1]], max_new_tokens=2, cuda_graph=True, device="cpu")
+
+
+def test_rollout_is_frozen_and_does_not_import_distill():
+    r = generate(CounterModel(), [[1]], max_new_tokens=2, temperature=0)
+    with pytest.raises(Exception):
+        r.tokens = None
+    assert r.tokens.dtype == torch.long and r.logprobs.dtype == torch.float32
+    for path in pathlib.Path(rollout.__file__).parent.glob("*.py"):  # imports point one way
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            assert not any(n.split(".")[0] in ("distill", "planning_eval", "transformers") for n in names), path
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_cuda_graph_decode_matches_eager(dtype):
+    model = tiny_model(seed=5).to(device="cuda", dtype=dtype)
+    prompts = ragged_prompts(n=4, lo=5, hi=40, seed=5)
+    eager = generate(model, prompts, max_new_tokens=32, temperature=0)
+    graph = generate(model, prompts, max_new_tokens=32, temperature=0, cuda_graph=True)
+    assert eager.completions == graph.completions
+    torch.testing.assert_close(eager.logprobs, graph.logprobs, atol=1e-4 if dtype == torch.float32 else 5e-2, rtol=0)
+    s1 = generate(model, prompts, max_new_tokens=32, seed=0, cuda_graph=True)
+    s2 = generate(model, prompts, max_new_tokens=32, seed=0, cuda_graph=True)
+    assert torch.equal(s1.tokens, s2.tokens)
+
+
+def test_cached_head_copy_follows_weight_updates():
+    """The CPU decode path keeps transposed weight copies; in-place updates (optimizer steps,
+    copy_ into an inference copy) must be seen by the next rollout."""
+    model = tiny_model(seed=6, tied=True)
+    prompts = ragged_prompts(n=2, lo=4, hi=9, seed=6)
+    before = generate(model, prompts, max_new_tokens=6, temperature=0)
+    with torch.no_grad():
+        model.embed_tokens.weight.mul_(-1.0).add_(0.01)  # in place: same storage, new version
+        model.layers[1].mlp.down_proj.weight.mul_(3.0)
+        model.layers[0].self_attn.q_proj.weight.copy_(torch.randn_like(model.layers[0].self_attn.q_proj.weight))
+    after = generate(model, prompts, max_new_tokens=6, temperature=0)
+    logits, targets, cmask = teacher_forced_logits(model, after)
+    ref = torch.log_softmax(logits, -1).gather(-1, targets[..., None])[..., 0]
+    torch.testing.assert_close(after.logprobs[:, 1:][cmask], ref[cmask], atol=1e-4, rtol=0)
+    assert before.completions != after.completions
+
+
+def test_cached_forward_matches_full_forward_in_chunks():
+    model = tiny_model(seed=7, kv=1)
+    ids = torch.randint(0, VOCAB, (2, 12), generator=torch.Generator().manual_seed(7))
+    valid = torch.ones(2, 12, dtype=torch.bool)
+    valid[1, :3] = False
+    pos = (valid.long().cumsum(-1) - 1).clamp(min=0)
+    cache = KVCache(*model.kv_layout()[:1], 2, 12, *model.kv_layout()[1:], dtype=torch.float32, device="cpu")
+    chunks = []
+    with torch.no_grad():
+        for a, b in ((0, 5), (5, 6), (6, 12)):
+            cache.open(valid[:, a:b])
+            chunks.append(model.forward_cached(ids[:, a:b], pos[:, a:b], cache))
+        full = model(ids, attention_mask=valid)
+        hidden = model(ids, attention_mask=valid, return_hidden=True)
+    torch.testing.assert_close(torch.cat(chunks, 1)[valid], full[valid], atol=1e-5, rtol=0)
+    torch.testing.assert_close(hidden, model.hidden_states(ids, attention_mask=valid))
