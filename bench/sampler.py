@@ -10,6 +10,7 @@ Figures (same process, same weights, same prompts: 8 ragged left-padded prompts 
   S4  batch rows vs each prompt alone: greedy tokens, max |logprob diff|   same; <= 1e-4
   S5  time per token at 512 new / at 32 new (batch 8)                   <= 1.5
   S6  max |sampler logprob - teacher-forced logprob| (temperature 0.9)  <= 1e-4
+  SR  tokens/s with per-row seeds / with one seed (B 8, 128 new, T 0.9)  ~1x (info)
   BW  decode step time at context ~C and the achieved memory bandwidth
       (weight bytes + KV bytes read per step) / step time; on a GPU with a known peak, the
       utilisation (G1: >= 50% at batch 8 and 64, context ~1.3k).
@@ -187,6 +188,17 @@ def main():
     m = r.completion_mask[:, 1:]
     res["S6_max_err"] = (tf[m] - r.logprobs[:, 1:][m]).abs().max().item()
     rows.append(("S6 max |logprob - teacher-forced| (T=0.9)", f"{res['S6_max_err']:.1e}", "<= 1e-4 (fp32)"))
+
+    # ---- SR: per-row seeds (one generator per row) vs one seed for the batch ---------------------
+    def sampled(seed):
+        return generate(model, prompts8, max_new_tokens=128, temperature=0.9, seed=seed, cuda_graph=graph)
+
+    t = best_times({"one": lambda: sampled(0), "rows": lambda: sampled(list(range(8)))}, device, args.repeats)
+    res["SR_one_seed_tok_s"], res["SR_per_row_tok_s"] = 8 * 128 / t["one"], 8 * 128 / t["rows"]
+    res["SR_ratio"] = t["one"] / t["rows"]
+    rows.append(("SR tok/s per-row seeds / one seed (B8, T=0.9)",
+                 f"{res['SR_per_row_tok_s']:.0f} / {res['SR_one_seed_tok_s']:.0f} = {res['SR_ratio']:.2f}x",
+                 "~1x (info)"))
 
     # ---- BW / G1: achieved memory bandwidth at long context -------------------------------------
     batches = [int(b) for b in (args.bw_batches or ("8,64" if device.type == "cuda" else "8")).split(",")]

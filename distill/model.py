@@ -402,6 +402,14 @@ class CausalLM(nn.Module):
             valid = attention_mask.bool()
             if position_ids is None:
                 position_ids = (valid.long().cumsum(-1) - 1).clamp(min=0)
+            if not bool((valid[:, 1:] & ~valid[:, :-1]).any()):
+                # Every row is a valid prefix (right padding or none): causal attention alone never
+                # lets a valid query see a pad key, so the fast is_causal kernel gives the same
+                # outputs at valid positions (pad positions are unspecified either way). An explicit
+                # (B, 1, T, T) mask is ~7x slower on CPU for training-length sequences.
+                x = self.embed_tokens(input_ids)  # (B, T, H)
+                cos, sin = self._rope(position_ids, x.dtype)
+                return self._run_layers(x, cos, sin, None)
             idx = torch.arange(T, device=input_ids.device)
             causal = idx[None, :] <= idx[:, None]  # (T, T)
             mask = (causal & valid[:, None, :]) | torch.eye(T, dtype=torch.bool, device=input_ids.device)

@@ -139,7 +139,7 @@ def format_table(metrics, *, collision_method: str | None = None, digits: int = 
 
     Args:
         metrics: one ``score`` dict, or ``{name: dict}``, or a list of ``(name, dict)``.
-        collision_method: which collision to show (default: ``box_overlap`` when every row has it,
+        collision_method: which collision to show (default: ``box_overlap`` when any row has it,
             else ``occupancy_vehicle_pedestrian``, else ``occupancy_vehicle``).
     """
     if isinstance(metrics, Mapping) and "n_frames" in metrics:
@@ -152,7 +152,7 @@ def format_table(metrics, *, collision_method: str | None = None, digits: int = 
         raise ValueError("metrics: no rows to format")
     if collision_method is None:
         for cand in ("box_overlap", "occupancy_vehicle_pedestrian", "occupancy_vehicle"):
-            if all(cand in m["collision_per_step"] for _, m in rows):
+            if any(cand in m["collision_per_step"] for _, m in rows):
                 collision_method = cand
                 break
     lines = [

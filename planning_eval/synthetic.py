@@ -316,26 +316,35 @@ def generate_frames(num: int, seed: int, *, max_objects: int = 32) -> Frames:
     return Frames(tokens, records, fut[:, 1:].copy(), out_boxes, out_valid, out_class)
 
 
+_WINDOWS = np.array([3, 5, 7, 9, 13, 17, 25, 35, 51, 75])  # odd window sizes (cells) a box is tested on
+
+
 def rasterize(frames: Frames, rows=None) -> tuple[np.ndarray, np.ndarray]:
     """Packed internal-layout grids (F,7,200,25) uint8: (vehicle, vehicle + pedestrian).
 
-    A cell is occupied when its centre lies in a valid box (boundary included).
+    A cell is occupied when its centre lies in a valid box (boundary included). Each box is tested
+    on the cells of a window around it (odd sizes from a short list, so boxes group into few array
+    shapes). The test is a monotone function of the column along a row (exact float64 expressions,
+    each rounding monotone), so a box's occupied cells in a row form one run: the runs are written
+    a byte at a time (first/last byte masked) instead of a bit at a time.
     """
-    rows = np.arange(len(frames.tokens)) if rows is None else np.asarray(rows)
+    rows = np.arange(len(frames.tokens)) if rows is None else np.asarray(rows, dtype=np.intp)
     f = rows.size
     packed = np.zeros((2, f, 7, GRID, GRID // 8), np.uint8)
     boxes, valid, gcls = frames.boxes[rows], frames.valid[rows], frames.grid_class[rows]
     fi, si, mi = np.nonzero(valid & (gcls[:, None, :] > 0))
     b = boxes[fi, si, mi].astype(np.float64)  # (B, 5)
-    g = gcls[fi, mi]
+    veh = gcls[fi, mi] == 1
+    grid_row0 = (fi * 7 + si) * GRID  # flat index of the box's (frame, step) grid's row 0
     cs, sn = np.abs(np.cos(b[:, 4])), np.abs(np.sin(b[:, 4]))
-    sizes = np.array([3, 5, 7, 9, 13, 17, 25, 35, 51, 75])
+    n = len(_WINDOWS)
     need_r = 2 * np.ceil((b[:, 2] * sn + b[:, 3] * cs) / 2 / RESOLUTION).astype(int) + 3  # rows: along y
     need_c = 2 * np.ceil((b[:, 2] * cs + b[:, 3] * sn) / 2 / RESOLUTION).astype(int) + 3  # cols: along x
-    key = np.searchsorted(sizes, need_r) * len(sizes) + np.searchsorted(sizes, need_c)
+    key = np.searchsorted(_WINDOWS, need_r) * n + np.searchsorted(_WINDOWS, need_c)
+    runs = []  # per window shape: (flat grid row, first column, run length, is vehicle)
     for kk in np.unique(key):
-        sel = key == kk
-        kr, kc = sizes[kk // len(sizes)], sizes[kk % len(sizes)]
+        sel = np.nonzero(key == kk)[0]
+        kr, kc = _WINDOWS[kk // n], _WINDOWS[kk % n]
         bb = b[sel]
         rc = np.rint((bb[:, 1] - _START) / RESOLUTION).astype(int)
         cc = np.rint((-bb[:, 0] - _START) / RESOLUTION).astype(int)
@@ -344,15 +353,28 @@ def rasterize(frames: Frames, rows=None) -> tuple[np.ndarray, np.ndarray]:
         py = rr * RESOLUTION + _START - bb[:, 1, None, None]
         px = -(cl * RESOLUTION + _START) - bb[:, 0, None, None]
         c4, s4 = np.cos(bb[:, 4])[:, None, None], np.sin(bb[:, 4])[:, None, None]
-        inside = (np.abs(px * c4 + py * s4) <= bb[:, 2, None, None] / 2) & (np.abs(-px * s4 + py * c4) <= bb[:, 3, None, None] / 2)
-        inside &= (rr >= 0) & (rr < GRID) & (cl >= 0) & (cl < GRID)
-        j, a, e = np.nonzero(inside)
-        r_i, c_i = rr[j, a, 0], cl[j, 0, e]
-        f_i, s_i = fi[sel][j], si[sel][j]
-        bits = (np.uint8(128) >> (c_i & 7).astype(np.uint8)).astype(np.uint8)
-        is_veh = g[sel][j] == 1
-        np.bitwise_or.at(packed[1], (f_i, s_i, r_i, c_i >> 3), bits)
-        np.bitwise_or.at(packed[0], (f_i[is_veh], s_i[is_veh], r_i[is_veh], c_i[is_veh] >> 3), bits[is_veh])
+        inside = np.abs(px * c4 + py * s4) <= bb[:, 2, None, None] / 2  # (B, Kr, Kc)
+        inside &= np.abs(-px * s4 + py * c4) <= bb[:, 3, None, None] / 2
+        inside &= (cl >= 0) & (cl < GRID)
+        length = inside.sum(-1)  # (B, Kr)
+        ok = (length > 0) & (rr[..., 0] >= 0) & (rr[..., 0] < GRID)
+        j, a = np.nonzero(ok)
+        first = inside[j, a].argmax(-1) + cc[j] - kc // 2
+        runs.append((grid_row0[sel][j] + rr[j, a, 0], first, length[j, a], veh[sel][j]))
+    if runs:
+        flat_row, first, length, is_veh = (np.concatenate(x) for x in zip(*runs))
+        last = first + length - 1
+        b0, b1 = first >> 3, last >> 3
+        nbytes = b1 - b0 + 1
+        run = np.repeat(np.arange(flat_row.size), nbytes)
+        byte = np.arange(run.size) - np.repeat(np.cumsum(nbytes) - nbytes, nbytes) + b0[run]  # (R,)
+        lo = np.maximum(first[run] - 8 * byte, 0)  # first bit of the run in this byte (0 = MSB)
+        hi = np.minimum(last[run] - 8 * byte, 7)
+        bits = ((0xFF >> lo) & (0xFF << (7 - hi)) & 0xFF).astype(np.uint8)
+        index = flat_row[run] * (GRID // 8) + byte
+        np.bitwise_or.at(packed[1].reshape(-1), index, bits)
+        v = is_veh[run]
+        np.bitwise_or.at(packed[0].reshape(-1), index[v], bits[v])
     return packed[0], packed[1]
 
 

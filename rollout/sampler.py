@@ -42,10 +42,21 @@ Deliberate choices:
      top-k, top-p); for greedy (temperature 0) it holds log_softmax(raw logits) at the argmax.
   2. ``tokens`` is trimmed to P + L columns (L = longest completion); all-pad trailing columns
      (from the periodic stop check) are dropped.
+  3. Per-row seeds: ``seed`` may be a sequence of B ints; row b then draws its race noise from its
+     own torch.Generator seeded with ``seed[b]`` (``rollout.sampling.race_noise``), V exponentials
+     per step, the same draws ``generate(model, [prompts[b]], seed=seed[b])`` makes alone. So a
+     row's tokens depend only on its prompt and its seed, not on the batch it was decoded in (the
+     trainer seeds rollouts per example, independent of ranks and micro-batching); they equal the
+     alone run's up to the logits' floating-point batch invariance (``test_batch_invariance``).
+     Every row draws once at every step, finished or not: a row's draws before its EOS are
+     those of the alone run, and draws after it only feed forced pads. The forward stays batched;
+     only the noise draw is per row (B small generator calls per step). An int ``seed`` keeps one
+     generator for the batch, exactly as before.
 """
 from __future__ import annotations
 
 import dataclasses
+import operator
 from collections.abc import Sequence
 
 import torch
@@ -104,16 +115,50 @@ def _left_pad(prompts: Sequence[Sequence[int]], pad_token_id: int):
     return ids, mask
 
 
+def _generators(seed, generator, batch: int, device: torch.device):
+    """The generator argument for ``select_tokens``: None, one torch.Generator, or ``batch`` of them."""
+    if seed is None:
+        if generator is None or isinstance(generator, torch.Generator):
+            return generator
+        gens = list(generator)
+        if len(gens) != batch or not all(isinstance(g, torch.Generator) for g in gens):
+            raise ValueError(f"generator must be one torch.Generator or {batch} of them (one per prompt), "
+                             f"got {len(gens)} items")
+        return gens
+    ndim = getattr(seed, "ndim", None)  # tensors / arrays: 0-dim is one seed, 1-dim one per row
+    if ndim == 0 or (ndim is None and not isinstance(seed, Sequence)):
+        try:
+            return torch.Generator(device=device).manual_seed(operator.index(seed))
+        except TypeError:
+            raise ValueError(f"seed must be an int or a sequence of ints (one per prompt), got {seed!r}") from None
+    if isinstance(seed, (str, bytes)):
+        raise ValueError(f"seed must be an int or a sequence of ints (one per prompt), got {seed!r}")
+    seeds = list(seed)
+    if len(seeds) != batch:
+        raise ValueError(f"seed: got {len(seeds)} seeds for {batch} prompts; pass one int or one seed per prompt")
+    gens = []
+    for i, s in enumerate(seeds):
+        try:
+            gens.append(torch.Generator(device=device).manual_seed(operator.index(s)))
+        except TypeError:
+            raise ValueError(f"seed[{i}] must be an int, got {s!r}") from None
+    return gens
+
+
 @torch.inference_mode()
 def generate(model, prompts: Sequence[Sequence[int]], *, max_new_tokens: int, temperature: float = 1.0,
              top_p: float = 1.0, top_k: int = 0, eos_token_ids: Sequence[int] = (), pad_token_id: int = 0,
-             seed: int | None = None, generator: torch.Generator | None = None,
+             seed: int | Sequence[int] | None = None,
+             generator: torch.Generator | Sequence[torch.Generator] | None = None,
              device: torch.device | str | None = None, cuda_graph: bool = False,
              stop_check_interval: int = 8) -> Rollout:
     """Sample completions for ``prompts`` (list of token-id lists, any lengths) from ``model``.
 
-    temperature 0 = greedy. ``seed`` seeds a private torch.Generator (reproducible rollouts);
-    ``generator`` passes one explicitly (``seed`` wins if both). ``device`` defaults to the model's.
+    temperature 0 = greedy. ``seed``: an int seeds one private torch.Generator for the batch
+    (reproducible rollouts); a sequence of ints, one per prompt, gives row b its own generator
+    seeded with ``seed[b]``, so row b samples exactly what it would sample alone with that seed
+    (deliberate choice 3). ``generator`` passes one generator, or one per prompt, explicitly
+    (``seed`` wins if both). ``device`` defaults to the model's.
     Returns a ``Rollout`` (shapes in its docstring)."""
     if not isinstance(max_new_tokens, int) or max_new_tokens < 1:
         raise ValueError(f"max_new_tokens must be an int >= 1, got {max_new_tokens!r}")
@@ -124,11 +169,9 @@ def generate(model, prompts: Sequence[Sequence[int]], *, max_new_tokens: int, te
     device = torch.device(device) if device is not None else param.device
     if cuda_graph and device.type != "cuda":
         raise ValueError(f"cuda_graph=True needs a CUDA device, got {device}")
-    if seed is not None:
-        generator = torch.Generator(device=device).manual_seed(seed)
-
     prompt_ids, prompt_valid = _left_pad(prompts, pad_token_id)  # (B, P)
     B, P = prompt_ids.shape
+    generator = _generators(seed, generator, B, device)
     N = max_new_tokens
     prompt_ids, prompt_valid = prompt_ids.to(device), prompt_valid.to(device)
     num_layers, num_kv, head_dim = model.kv_layout()

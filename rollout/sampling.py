@@ -11,14 +11,22 @@ A token is drawn with the exponential-race trick, argmax(log q - log E) with E ~
 which equals sampling from q and needs no host synchronisation (unlike torch.multinomial on some
 backends) while drawing from an explicit, seedable torch.Generator.
 
+Per-row generators (``generator`` a sequence, one per row): row b's noise E[b] (V,) is drawn from
+generator b alone, V exponentials per call exactly as a (1, V) batch would draw them, so a row's
+token depends only on its logits and its own generator's state, never on its batch neighbours.
+The noise is drawn row by row (B small generator calls); the filter, the race and the gather stay
+vectorised over the batch.
+
 Returned log-probability: log q(token), the log-prob under the distribution actually sampled from.
 Greedy (temperature == 0): argmax of the raw logits, with log_softmax(raw logits) at the argmax.
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 
-__all__ = ["sampling_logprobs", "select_tokens", "check_sampling_args"]
+__all__ = ["sampling_logprobs", "select_tokens", "race_noise", "check_sampling_args"]
 
 
 def check_sampling_args(temperature: float, top_k: int, top_p: float) -> None:
@@ -51,15 +59,30 @@ def sampling_logprobs(logits: torch.Tensor, temperature: float = 1.0, top_k: int
     return torch.log_softmax(x, dim=-1)
 
 
+def race_noise(like: torch.Tensor, generator: torch.Generator | Sequence[torch.Generator] | None) -> torch.Tensor:
+    """Exp(1) noise shaped like ``like`` (B, V), clamped away from 0: from one generator for the
+    whole batch, or, for a sequence of B generators, row b from generator b (module docstring)."""
+    e = torch.empty_like(like, dtype=torch.float32)  # (B, V)
+    if generator is None or isinstance(generator, torch.Generator):
+        e.exponential_(generator=generator)
+    else:
+        if len(generator) != like.shape[0]:
+            raise ValueError(f"generator: got {len(generator)} generators for {like.shape[0]} rows")
+        for row, g in zip(e, generator):
+            row.exponential_(generator=g)  # (V,) contiguous view: same draws as a (1, V) tensor
+    return e.clamp_min_(1e-30)
+
+
 def select_tokens(logits: torch.Tensor, *, temperature: float, top_k: int, top_p: float,
-                  generator: torch.Generator | None = None):
-    """Pick one token per row. Returns (tokens (B,) long, logprobs (B,) fp32); see module docstring."""
+                  generator: torch.Generator | Sequence[torch.Generator] | None = None):
+    """Pick one token per row of ``logits`` (B, V). ``generator``: None (global RNG), one
+    torch.Generator for the batch, or a sequence of B generators (row b draws from generator b
+    only). Returns (tokens (B,) long, logprobs (B,) fp32); see module docstring."""
     if temperature == 0:
         x = logits.float()
         tokens = x.max(dim=-1).indices  # (B,) first maximal index, like argmax (faster on CPU)
         logp = torch.log_softmax(x, dim=-1)  # (B, V)
     else:
         logp = sampling_logprobs(logits, temperature, top_k, top_p)  # (B, V)
-        e = torch.empty_like(logp).exponential_(generator=generator).clamp_min_(1e-30)
-        tokens = (logp - e.log()).argmax(dim=-1)  # (B,)
+        tokens = (logp - race_noise(logp, generator).log()).argmax(dim=-1)  # (B,)
     return tokens, logp.gather(-1, tokens[:, None]).squeeze(-1)

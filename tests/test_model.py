@@ -53,6 +53,24 @@ def test_ours_to_hf_parity(tmp_path, tied, heads, kv):
     assert torch.isfinite(ours).all()
 
 
+def test_right_padded_batch_takes_the_causal_path_with_equal_logits(tmp_path):
+    """Right padding (every row a valid prefix) uses the unmasked causal kernel; the valid
+    positions must equal HF with the explicit mask and each row run alone."""
+    model = CausalLM(tiny_config(), seed=3).eval()
+    model.save_pretrained(tmp_path)
+    hf = hf_load(tmp_path)
+    ids, left = ragged_batch(96, B=3, T=14, seed=4)
+    mask = left.flip(-1)  # the same lengths, padding on the right
+    with torch.no_grad():
+        ours = model(ids, attention_mask=mask)
+        ref = hf(ids, attention_mask=mask).logits
+        valid = mask.bool()
+        torch.testing.assert_close(ours[valid], ref[valid], atol=1e-5, rtol=0)
+        for b in range(3):
+            n = int(mask[b].sum())
+            torch.testing.assert_close(ours[b, :n], model(ids[b:b + 1, :n])[0], atol=1e-5, rtol=0)
+
+
 @pytest.mark.parametrize("tied", [True, False])
 @pytest.mark.parametrize("heads,kv", [(4, 4), (4, 2), (8, 2)])
 def test_hf_to_ours_parity(tmp_path, tied, heads, kv):

@@ -294,3 +294,111 @@ def test_cached_forward_matches_full_forward_in_chunks():
         hidden = model(ids, attention_mask=valid, return_hidden=True)
     torch.testing.assert_close(torch.cat(chunks, 1)[valid], full[valid], atol=1e-5, rtol=0)
     torch.testing.assert_close(hidden, model.hidden_states(ids, attention_mask=valid))
+
+
+# ---- per-row seeds (sampler deliberate choice 3) --------------------------------------------------
+ROW_EOS = tuple(range(100, 112))  # 12 of 384 ids: some rows stop early, some run to the end
+
+
+@pytest.mark.parametrize("temperature,top_k,top_p", [(0.9, 0, 1.0), (0.9, 40, 0.85)])
+def test_per_row_seeds_match_each_prompt_alone(temperature, top_k, top_p):
+    model = tiny_model(seed=8)
+    prompts = ragged_prompts(n=6, lo=3, hi=40, seed=8)
+    seeds = [11, 5, 11, 2**40 + 3, 0, 977]  # a repeated seed too: rows stay independent of each other
+    kw = dict(max_new_tokens=24, temperature=temperature, top_k=top_k, top_p=top_p, eos_token_ids=ROW_EOS,
+              pad_token_id=0)
+    batch = generate(model, prompts, seed=seeds, **kw)
+    lengths = [len(c) for c in batch.completions]
+    assert min(lengths) < 12 and max(lengths) == 24, lengths  # finished rows keep drawing alongside live ones
+    for b, p in enumerate(prompts):
+        alone = generate(model, [p], seed=seeds[b], **kw)
+        assert batch.completions[b] == alone.completions[0], b
+        n = len(alone.completions[0])
+        got = batch.logprobs[b, batch.completion_mask[b]]
+        assert got.numel() == n
+        torch.testing.assert_close(got, alone.logprobs[0, alone.completion_mask[0]], atol=1e-4, rtol=0)
+    # the same (prompt, seed) pairs in another order and batch composition give the same rows
+    order = [4, 1, 5, 0]
+    sub = generate(model, [prompts[i] for i in order], seed=[seeds[i] for i in order], **kw)
+    assert sub.completions == [batch.completions[i] for i in order]
+    # int seed: one generator for the batch, different from per-row seeding
+    one = generate(model, prompts, seed=seeds[0], **kw)
+    assert one.completions != batch.completions
+
+
+def _race_reference(logits, steps, generators, shared):
+    """Plain re-implementation of the exponential race over fixed logits (float64 log q)."""
+    logq = torch.log_softmax(torch.as_tensor(logits, dtype=torch.float64), -1)
+    rows = []
+    for _ in range(steps):
+        if shared:
+            e = torch.empty(len(generators[0]), len(logits)).exponential_(generator=generators[0][0])
+        else:
+            e = torch.stack([torch.empty(1, len(logits)).exponential_(generator=g)[0] for g in generators])
+        rows.append((logq.float() - e.clamp_min(1e-30).log()).argmax(-1))
+    return torch.stack(rows, 1)  # (B, steps)
+
+
+def test_seed_int_and_list_draw_as_documented():
+    """An int seed draws (B, V) noise per step from one generator (unchanged behaviour); a list
+    draws (V,) per row from each row's own generator."""
+    model, B, steps = FixedLogits(LOGITS), 5, 4
+    one = generate(model, [[0]] * B, max_new_tokens=steps, seed=3)
+    ref = _race_reference(LOGITS, steps, [[torch.Generator().manual_seed(3)] * B], shared=True)
+    assert torch.equal(one.tokens[:, 1:], ref)
+    seeds = [3, 9, 3, 40, 1]
+    per_row = generate(model, [[0]] * B, max_new_tokens=steps, seed=seeds)
+    ref = _race_reference(LOGITS, steps, [torch.Generator().manual_seed(s) for s in seeds], shared=False)
+    assert torch.equal(per_row.tokens[:, 1:], ref)
+    assert torch.equal(per_row.tokens[0], per_row.tokens[2])  # same seed, same row
+    assert torch.equal(per_row.tokens[0], generate(model, [[0]], max_new_tokens=steps, seed=3).tokens[0])
+    # explicit generators, one per row, and tensors of seeds behave like the list of ints
+    gens = [torch.Generator().manual_seed(s) for s in seeds]
+    assert torch.equal(generate(model, [[0]] * B, max_new_tokens=steps, generator=gens).tokens, per_row.tokens)
+    assert torch.equal(generate(model, [[0]] * B, max_new_tokens=steps, seed=torch.tensor(seeds)).tokens,
+                       per_row.tokens)
+
+
+def test_per_row_seeds_sampling_distribution_and_greedy():
+    expected = torch.tensor(_expected(1.5, 4, 0.8), dtype=torch.float64)
+    rows = 2000
+    r = generate(FixedLogits(LOGITS), [[0]] * rows, max_new_tokens=1, temperature=1.5, top_k=4, top_p=0.8,
+                 seed=list(range(rows)))
+    counts = torch.bincount(r.tokens[:, 1], minlength=len(LOGITS)).double()
+    support = expected > 0
+    assert (counts[~support] == 0).all()
+    chi2 = (((counts - rows * expected) ** 2)[support] / (rows * expected[support])).sum().item()
+    assert chi2 < {1: 10.8, 2: 13.8, 3: 16.3}[int(support.sum()) - 1], chi2
+    torch.testing.assert_close(r.logprobs[:, 1].double(), expected.log()[r.tokens[:, 1]], atol=1e-5, rtol=0)
+    model = tiny_model(seed=9)
+    prompts = ragged_prompts(n=3, lo=4, hi=12, seed=9)
+    greedy = generate(model, prompts, max_new_tokens=8, temperature=0, seed=[1, 2, 3])
+    assert greedy.completions == generate(model, prompts, max_new_tokens=8, temperature=0).completions
+
+
+def test_per_row_seed_bad_arguments():
+    model = CounterModel()
+    with pytest.raises(ValueError, match="seed: got 3 seeds for 2 prompts"):
+        generate(model, [[1], [2]], max_new_tokens=2, seed=[1, 2, 3])
+    with pytest.raises(ValueError, match="seed: got 1 seeds for 2 prompts"):
+        generate(model, [[1], [2]], max_new_tokens=2, seed=torch.tensor([1]))
+    with pytest.raises(ValueError, match="seed\\[1\\] must be an int"):
+        generate(model, [[1], [2]], max_new_tokens=2, seed=[1, 2.5])
+    with pytest.raises(ValueError, match="seed must be an int"):
+        generate(model, [[1], [2]], max_new_tokens=2, seed="12")
+    with pytest.raises(ValueError, match="seed must be an int"):
+        generate(model, [[1], [2]], max_new_tokens=2, seed=1.5)
+    with pytest.raises(ValueError, match="generator must be one torch.Generator or 2"):
+        generate(model, [[1], [2]], max_new_tokens=2, generator=[torch.Generator()])
+
+
+@pytest.mark.gpu
+def test_per_row_seeds_cuda_graph_match_alone():
+    model = tiny_model(seed=10).cuda()
+    prompts = ragged_prompts(n=6, lo=3, hi=40, seed=10)
+    seeds = [7, 8, 9, 7, 100, 3]
+    kw = dict(max_new_tokens=24, temperature=0.9, top_k=40, top_p=0.9, eos_token_ids=ROW_EOS)
+    for graph in (False, True):
+        batch = generate(model, prompts, seed=seeds, cuda_graph=graph, **kw)
+        for b, p in enumerate(prompts):
+            assert batch.completions[b] == generate(model, [p], seed=seeds[b], cuda_graph=graph, **kw).completions[0]

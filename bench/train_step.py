@@ -1,0 +1,88 @@
+"""D4: time GKD steps of the tiny preset and print the phase breakdown (benchmarks.md D4).
+
+    OMP_NUM_THREADS=2 python bench/train_step.py [--steps 3] [--max-new-tokens 160] [--lmbda 1.0] [--batched-rollout]
+
+Builds synthetic data (planning_eval.synthetic), a tiny-teacher checkpoint (random init, with the
+tokenizer trained on the data) and runs ``distill.trainer.train`` for ``--steps`` GKD steps of the
+tiny preset (tiny-student, batch 4 = 2 x 2, T=0.9), on-policy share ``--lmbda`` (1.0: every micro-batch
+is sampled, the step that D4 times). Prints a table of the mean seconds per phase (rollout,
+teacher scoring, student forward+backward, optimizer) over the steps after the first (warm-up),
+their shares of the step, and last one JSON line with the figures.
+"""
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import statistics
+import sys
+import tempfile
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--steps", type=int, default=3)
+    p.add_argument("--max-new-tokens", type=int, default=160)
+    p.add_argument("--lmbda", type=float, default=1.0)
+    p.add_argument("--num-train", type=int, default=32)
+    p.add_argument("--batched-rollout", action="store_true",
+                   help="one rollout.generate call per step (sampling.per_example_seed=false) instead of one per row")
+    args = p.parse_args(argv)
+
+    import torch
+
+    from distill.checkpoint import save_checkpoint
+    from distill.data import read_messages
+    from distill.model import CausalLM
+    from distill.presets import model_preset, tiny
+    from distill.tokenizer import train_tokenizer
+    from distill.trainer import train
+    from planning_eval.synthetic import write_dataset
+
+    work = tempfile.mkdtemp(prefix="bench_train_step_")
+    data = os.path.join(work, "data")
+    write_dataset(data, args.num_train, 4, 0)
+    texts = [m["content"] for r in read_messages(os.path.join(data, "train.json")) for m in r["messages"]]
+    tok = train_tokenizer(texts, 1024)
+    teacher = CausalLM(model_preset("tiny-teacher", -(-len(tok) // 64) * 64), seed=1)
+    cfg = tiny("gkd")
+    save_checkpoint(os.path.join(work, "teacher"), model_state=teacher.state_dict(), model_config=teacher.config,
+                    tokenizer=tok, run_config=cfg)
+    cfg = dataclasses.replace(
+        cfg, out=os.path.join(work, "run"),
+        model=dataclasses.replace(cfg.model, teacher=os.path.join(work, "teacher")),
+        data=dataclasses.replace(cfg.data, path=data),
+        train=dataclasses.replace(cfg.train, max_steps=args.steps + 1),
+        gkd=dataclasses.replace(cfg.gkd, lmbda=args.lmbda),
+        sampling=dataclasses.replace(cfg.sampling, max_new_tokens=args.max_new_tokens,
+                                     per_example_seed=not args.batched_rollout),
+        checkpoint=dataclasses.replace(cfg.checkpoint, each_epoch=False, save_state=False),
+        log=dataclasses.replace(cfg.log, tqdm=False))
+    history = train(cfg)[1:]  # the first step warms up
+
+    phases = [("rollout", "t_rollout"), ("teacher", "t_teacher"), ("student fwd+bwd", "t_student"),
+              ("optimizer", "t_optim")]
+    step = statistics.mean(r["t_step"] for r in history)
+    means = {k: statistics.mean(r[k] for r in history) for _, k in phases}
+    device = "cuda" if torch.cuda.is_available() else f"cpu ({platform.processor() or platform.machine()}, " \
+             f"{torch.get_num_threads()} threads)"
+    print(f"\nD4: tiny GKD step (batch {cfg.train.batch_size} = {cfg.train.micro_batch_size} x "
+          f"{cfg.train.batch_size // cfg.train.micro_batch_size}, lambda {args.lmbda}, {args.max_new_tokens} new "
+          f"tokens, {'batched' if args.batched_rollout else 'per-row seeded'} rollouts), mean of {len(history)} steps "
+          f"on {device}")
+    print(f"| phase | s/step | share |\n|---|---|---|")
+    for name, k in phases:
+        print(f"| {name} | {means[k]:.3f} | {means[k] / step:.1%} |")
+    print(f"| step | {step:.3f} | 100% |")
+    print(json.dumps({"bench": "train_step", "device": device, "steps": len(history),
+                      "rollout_mode": "batched" if args.batched_rollout else "per_row", "t_step": round(step, 4),
+                      **{k: round(v, 4) for k, v in means.items()},
+                      "rollout_share": round(means["t_rollout"] / step, 4),
+                      "on_policy": statistics.mean(r["on_policy"] for r in history),
+                      "tokens_per_s": round(statistics.mean(r["tokens_per_s"] for r in history), 1)}))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,347 @@
+"""Typed run configuration: one frozen dataclass per component, composed into ``RunConfig``.
+
+Contract (docs/interfaces.md, issue 5):
+  * Presets (``distill.presets``) are plain functions returning a ``RunConfig``; variants are made
+    with ``dataclasses.replace``.
+  * ``apply_overrides(cfg, ["--train.lr=5e-5", ...])`` parses each value against the field's type
+    (bool, int, float, str, tuple[...], Optional[...]); an unknown section/field or a value of the
+    wrong type raises ``ValueError`` naming the field.
+  * ``to_dict`` / ``from_dict`` round-trip a config through JSON (``run_config.json`` in every
+    checkpoint); ``format_config`` is what ``train.py`` prints at start.
+
+Batch semantics: ``train.batch_size`` is the GLOBAL batch (sequences per optimizer step, all ranks
+and micro-batches). ``train.micro_batch_size`` is the largest per-rank micro-batch; the per-rank
+micro-batch and the accumulation follow from the world size (``TrainConfig.layout``). The TRL coin
+of ``gkd.mixing="coin"`` is flipped per group of ``micro_batch_size`` consecutive rows of the global
+batch (TRL's micro-batch on one device), so the coins do not depend on the number of ranks.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import types
+import typing
+from dataclasses import dataclass, field
+from typing import Any, Optional
+
+__all__ = [
+    "ModelConfig", "DataConfig", "TrainConfig", "GKDConfig", "RLConfig", "SamplingConfig",
+    "CheckpointConfig", "LogConfig", "RunConfig", "METHODS",
+    "apply_overrides", "to_dict", "from_dict", "format_config", "config_diff",
+]
+
+METHODS = ("sft", "gkd", "rl")
+
+
+def _check_choice(section: str, name: str, value: Any, choices: tuple) -> None:
+    if value not in choices:
+        raise ValueError(f"{section}.{name} must be one of {choices}, got {value!r}")
+
+
+def _check_positive(section: str, name: str, value: Any, allow_zero: bool = False) -> None:
+    if value is None:
+        return
+    if (value < 0) if allow_zero else (value <= 0):
+        raise ValueError(f"{section}.{name} must be {'>= 0' if allow_zero else '> 0'}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Which models to train / distil from. ``student`` and ``teacher`` are an HF model directory
+    or a model preset name (``distill.presets.MODEL_PRESETS``); the teacher must be a directory."""
+
+    student: str = "tiny-student"
+    teacher: Optional[str] = None
+    precision: str = "auto"  # auto = bf16 mixed precision on CUDA, fp32 on CPU
+    device: str = "auto"  # auto = CUDA when available | cpu | cuda
+    gradient_checkpointing: bool = False
+    teacher_fsdp: bool = False  # shard the teacher too (default: replicated on every rank)
+    init_seed: int = 0  # init of a preset model
+
+    def __post_init__(self) -> None:
+        _check_choice("model", "precision", self.precision, ("auto", "bf16", "fp32"))
+        _check_choice("model", "device", self.device, ("auto", "cpu", "cuda"))
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """GPT-Driver-style JSONL messages: ``path/train_file`` (and ``val_file`` for held-out use)."""
+
+    path: str = ""
+    train_file: str = "train.json"
+    val_file: str = "val.json"
+    max_prompt_tokens: int = 2048
+    max_answer_tokens: int = 512
+    max_examples: Optional[int] = None  # keep the first N training examples
+    shuffle: bool = True
+    tokenizer_vocab_size: int = 1024  # BPE trained for preset models only
+
+    def __post_init__(self) -> None:
+        for name in ("max_prompt_tokens", "max_answer_tokens", "max_examples", "tokenizer_vocab_size"):
+            _check_positive("data", name, getattr(self, name))
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation. HF/TRL defaults: AdamW (0.9, 0.999, 1e-8, wd 0), linear decay, clip 1.0."""
+
+    lr: float = 5e-5
+    betas: tuple[float, float] = (0.9, 0.999)
+    eps: float = 1e-8
+    weight_decay: float = 0.0
+    warmup_steps: int = 0
+    epochs: int = 1
+    max_steps: Optional[int] = None  # stop (and end the schedule) after this many optimizer steps
+    batch_size: int = 8  # global sequences per optimizer step
+    micro_batch_size: int = 2  # largest per-rank micro-batch
+    grad_clip: Optional[float] = 1.0
+    loss_norm: str = "global"  # global valid-token count of the step | legacy: TRL per-micro-batch mean
+    chunk_size: int = 1024  # rows per chunk of the fused losses
+
+    def __post_init__(self) -> None:
+        _check_positive("train", "lr", self.lr)
+        _check_positive("train", "warmup_steps", self.warmup_steps, allow_zero=True)
+        for name in ("epochs", "max_steps", "batch_size", "micro_batch_size", "chunk_size", "grad_clip"):
+            _check_positive("train", name, getattr(self, name))
+        _check_choice("train", "loss_norm", self.loss_norm, ("global", "legacy"))
+        if len(self.betas) != 2:
+            raise ValueError(f"train.betas must have two values, got {self.betas!r}")
+
+    def layout(self, world_size: int) -> tuple[int, int]:
+        """(per-rank micro-batch, accumulation steps) for ``world_size`` ranks."""
+        if self.batch_size % world_size:
+            raise ValueError(f"train.batch_size={self.batch_size} is not divisible by the world size {world_size}")
+        per_rank = self.batch_size // world_size
+        micro = min(self.micro_batch_size, per_rank)
+        if per_rank % micro:
+            raise ValueError(f"train.micro_batch_size={self.micro_batch_size} does not divide the per-rank "
+                             f"batch {per_rank} (train.batch_size={self.batch_size}, world size {world_size})")
+        return micro, per_rank // micro
+
+
+@dataclass(frozen=True)
+class GKDConfig:
+    """Generalized JSD (method.md sections 1 and 4). beta 0 = forward KL(T||S), 1 = reverse KL(S||T)."""
+
+    beta: float = 0.5
+    lmbda: float = 0.5  # on-policy share
+    mixing: str = "coin"  # coin: TRL's per-micro-batch flip | fraction: a fixed share of rows per batch
+    seq_kd: bool = False  # teacher-generated answers on off-policy rows
+    temperature: float = 1.0  # loss temperature tau (TRL's training path uses 1)
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.beta <= 1.0:
+            raise ValueError(f"gkd.beta must be in [0, 1], got {self.beta}")
+        if not 0.0 <= self.lmbda <= 1.0:
+            raise ValueError(f"gkd.lmbda must be in [0, 1], got {self.lmbda}")
+        _check_choice("gkd", "mixing", self.mixing, ("coin", "fraction"))
+        _check_positive("gkd", "temperature", self.temperature)
+
+
+@dataclass(frozen=True)
+class RLConfig:
+    """Sampled-token advantage (method.md section 2); always on-policy."""
+
+    logprob_temperature: Optional[float] = None  # None = the sampling temperature (the OPSD code)
+
+    def __post_init__(self) -> None:
+        _check_positive("rl", "logprob_temperature", self.logprob_temperature)
+
+
+@dataclass(frozen=True)
+class SamplingConfig:
+    """Student (and seq_kd teacher) sampling; TRL's GKD defaults made explicit."""
+
+    temperature: float = 0.9
+    top_k: int = 0
+    top_p: float = 1.0
+    max_new_tokens: int = 512
+    per_example_seed: bool = True  # seed each example's rollout from (seed, step, example index)
+
+    def __post_init__(self) -> None:
+        _check_positive("sampling", "temperature", self.temperature)
+        _check_positive("sampling", "top_k", self.top_k, allow_zero=True)
+        _check_positive("sampling", "max_new_tokens", self.max_new_tokens)
+        if not 0.0 < self.top_p <= 1.0:
+            raise ValueError(f"sampling.top_p must be in (0, 1], got {self.top_p}")
+
+
+@dataclass(frozen=True)
+class CheckpointConfig:
+    every_steps: int = 0  # also write RUN/step_<n>/ every N steps (0 = off)
+    each_epoch: bool = True  # RUN/epoch_<k>/
+    save_state: bool = True  # optimizer / scheduler / RNG for --resume
+
+    def __post_init__(self) -> None:
+        _check_positive("checkpoint", "every_steps", self.every_steps, allow_zero=True)
+
+
+@dataclass(frozen=True)
+class LogConfig:
+    every_steps: int = 1
+    tqdm: bool = True
+    token_metrics: bool = True  # KL estimate and sampler/trainer logprob gap (one extra no-grad pass)
+
+    def __post_init__(self) -> None:
+        _check_positive("log", "every_steps", self.every_steps)
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    method: str = "sft"
+    seed: int = 42
+    out: str = ""
+    model: ModelConfig = field(default_factory=ModelConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    gkd: GKDConfig = field(default_factory=GKDConfig)
+    rl: RLConfig = field(default_factory=RLConfig)
+    sampling: SamplingConfig = field(default_factory=SamplingConfig)
+    checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
+    log: LogConfig = field(default_factory=LogConfig)
+
+    def __post_init__(self) -> None:
+        _check_choice("run", "method", self.method, METHODS)
+
+    def validate_for_training(self) -> None:
+        """Cross-field checks that only matter once a run starts."""
+        if not self.data.path:
+            raise ValueError("data.path is empty: pass --data DIR")
+        if not self.out:
+            raise ValueError("out is empty: pass --out RUN")
+        if self.method in ("gkd", "rl") and not self.model.teacher:
+            raise ValueError(f"method {self.method!r} needs a teacher: pass --teacher CKPT")
+
+
+# ---- (de)serialisation and overrides ---------------------------------------------------------
+def to_dict(cfg: Any) -> dict:
+    """Nested plain dict (tuples become lists in JSON)."""
+    return dataclasses.asdict(cfg)
+
+
+def _convert(value: Any, tp: Any, where: str) -> Any:
+    """Convert a JSON value or a CLI string to type ``tp`` (strict)."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if value is None or (isinstance(value, str) and value.lower() in ("none", "null")):
+            return None
+        return _convert(value, args[0], where)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if isinstance(value, str):
+            value = [v for v in value.strip("()[] ").split(",") if v.strip()]
+        if not isinstance(value, (list, tuple)):
+            raise ValueError(f"{where}: expected a tuple, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(v, args[0], where) for v in value)
+        if len(value) != len(args):
+            raise ValueError(f"{where}: expected {len(args)} values, got {value!r}")
+        return tuple(_convert(v, a, where) for v, a in zip(value, args))
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "1", "yes", "on"):
+            return True
+        if isinstance(value, str) and value.lower() in ("false", "0", "no", "off"):
+            return False
+        raise ValueError(f"{where}: expected a bool (true/false), got {value!r}")
+    if tp is int:
+        if isinstance(value, bool):
+            raise ValueError(f"{where}: expected an int, got {value!r}")
+        if isinstance(value, int):
+            return value
+        try:
+            return int(str(value))
+        except ValueError:
+            raise ValueError(f"{where}: expected an int, got {value!r}") from None
+    if tp is float:
+        if isinstance(value, bool):
+            raise ValueError(f"{where}: expected a float, got {value!r}")
+        try:
+            return float(value)
+        except (TypeError, ValueError):
+            raise ValueError(f"{where}: expected a float, got {value!r}") from None
+    if tp is str:
+        if not isinstance(value, str):
+            raise ValueError(f"{where}: expected a string, got {value!r}")
+        return value
+    raise ValueError(f"{where}: unsupported field type {tp!r}")
+
+
+def _hints(cls) -> dict:
+    return typing.get_type_hints(cls)
+
+
+def from_dict(d: dict, cls=RunConfig) -> Any:
+    """Inverse of ``to_dict``; unknown keys raise ValueError naming them."""
+    if not isinstance(d, dict):
+        raise ValueError(f"{cls.__name__}: expected a dict, got {type(d).__name__}")
+    hints = _hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - names)
+    if unknown:
+        raise ValueError(f"{cls.__name__}: unknown fields {unknown}")
+    kwargs = {}
+    for k, v in d.items():
+        tp = hints[k]
+        if dataclasses.is_dataclass(tp):
+            kwargs[k] = from_dict(v, tp)
+        else:
+            kwargs[k] = _convert(v, tp, f"{cls.__name__}.{k}")
+    return cls(**kwargs)
+
+
+def apply_overrides(cfg: RunConfig, overrides: list[str]) -> RunConfig:
+    """Apply ``--section.field=value`` (or ``--field=value`` for top-level fields) overrides."""
+    for item in overrides:
+        if not item.startswith("--") or "=" not in item:
+            raise ValueError(f"override {item!r} must look like --section.field=value")
+        key, value = item[2:].split("=", 1)
+        parts = key.split(".")
+        if len(parts) == 1:
+            hints = _hints(RunConfig)
+            if parts[0] not in hints or dataclasses.is_dataclass(hints[parts[0]]):
+                raise ValueError(f"unknown config field {key!r}")
+            cfg = dataclasses.replace(cfg, **{parts[0]: _convert(value, hints[parts[0]], key)})
+        elif len(parts) == 2:
+            section, name = parts
+            hints = _hints(RunConfig)
+            if section not in hints or not dataclasses.is_dataclass(hints[section]):
+                raise ValueError(f"unknown config section {section!r} in override {item!r}")
+            sub = getattr(cfg, section)
+            sub_hints = _hints(type(sub))
+            if name not in sub_hints:
+                raise ValueError(f"unknown config field {key!r} (fields of {section}: {sorted(sub_hints)})")
+            sub = dataclasses.replace(sub, **{name: _convert(value, sub_hints[name], key)})
+            cfg = dataclasses.replace(cfg, **{section: sub})
+        else:
+            raise ValueError(f"unknown config field {key!r}")
+    return cfg
+
+
+def format_config(cfg: RunConfig) -> str:
+    """Human-readable resolved config (``section.field = value`` lines)."""
+    lines = []
+    for k, v in to_dict(cfg).items():
+        if isinstance(v, dict):
+            lines += [f"{k}.{kk} = {vv!r}" for kk, vv in v.items()]
+        else:
+            lines.append(f"{k} = {v!r}")
+    return "\n".join(lines)
+
+
+# Fields that may differ between a run and its resumption.
+_RESUME_FREE = {"out", "log.every_steps", "log.tqdm", "log.token_metrics"}
+
+
+def config_diff(a: RunConfig, b: RunConfig, ignore=_RESUME_FREE) -> list[str]:
+    """Dotted names of fields that differ (JSON-normalised), minus ``ignore``."""
+    da, db = json.loads(json.dumps(to_dict(a))), json.loads(json.dumps(to_dict(b)))
+    out = []
+    for k in da:
+        if isinstance(da[k], dict):
+            out += [f"{k}.{kk}" for kk in da[k] if da[k][kk] != db[k].get(kk)]
+        elif da[k] != db[k]:
+            out.append(k)
+    return [k for k in out if k not in ignore]

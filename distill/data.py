@@ -1,0 +1,133 @@
+"""GPT-Driver-style chat examples -> token ids with answer-only labels, and micro-batch collation.
+
+Contract:
+  * ``load_examples(path, tokenizer, max_prompt_tokens, max_answer_tokens)`` reads JSONL lines
+    ``{"token": ..., "messages": [system, user, assistant]}`` (``token`` optional in real files),
+    renders each with the tokenizer's chat template in the Qwen3 no-think form and returns
+    ``Example``s: ``prompt_ids`` = the tokens of
+    ``<|im_start|>system\\n{S}<|im_end|>\\n<|im_start|>user\\n{U}<|im_end|>\\n``
+    ``<|im_start|>assistant\\n<think>\\n\\n</think>\\n\\n``
+    (``apply_chat_template(messages[:-1], add_generation_prompt=True, enable_thinking=False)``) and
+    ``answer_ids`` = the answer's tokens plus the closing ``<|im_end|>`` (the EOS the sampler stops
+    on): exactly the span a rollout from the prompt produces, and exactly what is supervised.
+  * A prompt or answer over its limit raises ValueError naming the example; nothing is truncated.
+  * ``collate(prompts, completions, pad_id)`` builds the layout ``rollout.generate`` returns:
+    left-padded prompts then right-padded completions, with attention and completion masks.
+
+Deliberate deviations:
+  1. The ``\\n`` the template writes after the final ``<|im_end|>`` is dropped (it is never
+     supervised and nothing supervised attends to it).
+  2. The prompt's tokens must be a prefix of the full conversation's tokens; a template or BPE
+     merge that breaks this is an error rather than a silently shifted label span.
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+
+import torch
+
+__all__ = ["Example", "read_messages", "render", "load_examples", "collate"]
+
+
+@dataclass(frozen=True)
+class Example:
+    index: int  # position in the file: the example's identity for seeding and sharding
+    token: str
+    prompt_ids: tuple[int, ...]
+    answer_ids: tuple[int, ...]  # answer + <|im_end|>; all supervised
+    messages: tuple[dict, ...] = ()
+
+
+def read_messages(path: str | os.PathLike) -> list[dict]:
+    """JSONL records with a "messages" list [system, user, assistant]; "token" defaults to the
+    line number. Raises ValueError naming file and line for malformed records."""
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"data file not found: {path}")
+    records = []
+    with open(path) as f:
+        for lineno, line in enumerate(f, 1):
+            if not line.strip():
+                continue
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError as e:
+                raise ValueError(f"{path}:{lineno}: not valid JSON ({e})") from None
+            msgs = rec.get("messages") if isinstance(rec, dict) else None
+            if (not isinstance(msgs, list) or len(msgs) < 2 or not all(isinstance(m, dict) for m in msgs)
+                    or msgs[-1].get("role") != "assistant"
+                    or not all(isinstance(m.get("content"), str) for m in msgs)):
+                raise ValueError(f"{path}:{lineno}: field 'messages' must be a list of "
+                                 "{role, content} dicts ending with the assistant answer")
+            records.append({"token": str(rec.get("token", lineno - 1)), "messages": msgs})
+    if not records:
+        raise ValueError(f"{path}: no examples")
+    return records
+
+
+def render(tokenizer, messages: list[dict]) -> tuple[str, str]:
+    """(prompt text, full text) in the Qwen3 no-think form via the tokenizer's chat template."""
+    prompt = tokenizer.apply_chat_template(messages[:-1], tokenize=False, add_generation_prompt=True,
+                                           enable_thinking=False)
+    full = tokenizer.apply_chat_template(messages, tokenize=False, enable_thinking=False)
+    return prompt, full
+
+
+def load_examples(path: str | os.PathLike, tokenizer, *, max_prompt_tokens: int, max_answer_tokens: int,
+                  max_examples: int | None = None) -> list[Example]:
+    """Tokenised examples of a JSONL file (see the module docstring)."""
+    path = os.fspath(path)
+    records = read_messages(path)
+    if max_examples is not None:
+        records = records[:max_examples]
+    im_end = tokenizer.convert_tokens_to_ids("<|im_end|>")
+    if im_end is None or im_end == tokenizer.unk_token_id:
+        raise ValueError("tokenizer has no <|im_end|> token (not a Qwen-style chat tokenizer)")
+    texts = [render(tokenizer, r["messages"]) for r in records]
+    prompt_ids = tokenizer([p for p, _ in texts], add_special_tokens=False)["input_ids"]
+    full_ids = tokenizer([f for _, f in texts], add_special_tokens=False)["input_ids"]
+    out = []
+    for i, (rec, p, f) in enumerate(zip(records, prompt_ids, full_ids)):
+        where = f"{path}: example {i} (token {rec['token']})"
+        if list(f[:len(p)]) != list(p):
+            raise ValueError(f"{where}: the prompt's tokens are not a prefix of the full conversation's "
+                             "tokens (chat template or tokenizer merges across the answer boundary)")
+        rest = list(f[len(p):])
+        if im_end not in rest:
+            raise ValueError(f"{where}: the rendered answer has no closing <|im_end|>")
+        answer = rest[:len(rest) - rest[::-1].index(im_end)]  # up to and including the last <|im_end|>
+        if len(p) > max_prompt_tokens:
+            raise ValueError(f"{where}: prompt has {len(p)} tokens, over data.max_prompt_tokens="
+                             f"{max_prompt_tokens} (answers are never truncated; raise the limit)")
+        if len(answer) > max_answer_tokens:
+            raise ValueError(f"{where}: answer has {len(answer)} tokens, over data.max_answer_tokens="
+                             f"{max_answer_tokens}")
+        out.append(Example(i, rec["token"], tuple(p), tuple(answer), tuple(rec["messages"])))
+    return out
+
+
+def collate(prompts: list[list[int]], completions: list[list[int]], pad_id: int):
+    """Left-pad prompts, right-pad completions (the ``rollout.Rollout`` layout).
+
+    Returns tokens (B, P+C) long, attention_mask (B, P+C) bool, completion_mask (B, P+C) bool,
+    where P / C are the longest prompt / completion.
+    """
+    if len(prompts) != len(completions) or not prompts:
+        raise ValueError(f"collate: need as many prompts as completions (> 0), got {len(prompts)} and "
+                         f"{len(completions)}")
+    P = max(len(p) for p in prompts)
+    C = max(max(len(c) for c in completions), 1)
+    B = len(prompts)
+    tokens = torch.full((B, P + C), pad_id, dtype=torch.long)
+    attn = torch.zeros((B, P + C), dtype=torch.bool)
+    comp = torch.zeros((B, P + C), dtype=torch.bool)
+    for b, (p, c) in enumerate(zip(prompts, completions)):
+        if not p:
+            raise ValueError(f"collate: prompt {b} is empty")
+        tokens[b, P - len(p):P] = torch.tensor(p, dtype=torch.long)
+        tokens[b, P:P + len(c)] = torch.tensor(c, dtype=torch.long)
+        attn[b, P - len(p):P + len(c)] = True
+        comp[b, P:P + len(c)] = True
+    return tokens, attn, comp  # (B, P+C) each

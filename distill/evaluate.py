@@ -1,0 +1,130 @@
+"""Greedy evaluation of a checkpoint on a data split: answers -> parsed plans -> metrics.
+
+Contract (``python eval.py generate ...`` calls ``main``; the pipeline calls ``evaluate_checkpoint``):
+  1. The prompts are the split's JSONL messages without the assistant answer, rendered with the
+     checkpoint's own chat template in the Qwen3 no-think form (``distill.data.render``): exactly
+     the prompts the models were trained on.
+  2. Decoding is greedy (``rollout.generate``, temperature 0), ``max_new_tokens`` 512 by default,
+     stopping at ``<|im_end|>`` / ``<|endoftext|>``. Prompts are sorted by length and batched so
+     rows of a batch need little padding; the sampler is batch invariant, so the answers do not
+     depend on the batch size.
+  3. Each answer is parsed by the strict parser (``planning_eval.parse_trajectory``); a frame that
+     fails is a format error (counted, never dropped). The lenient parse is recorded beside it and
+     scored separately (``metrics_lenient.json``), as the spec asks.
+  4. Outputs in ``out_dir`` (each written atomically): ``answers.jsonl`` (token, prompt, answer,
+     parsed), ``pred.pkl`` (token -> (6, 2) float array, strict parses only: the GPT-Driver
+     prediction format ``eval.py score`` reads), ``metrics.json`` and ``metrics_lenient.json``.
+
+Ground truth: ``DATA/gt`` for the ``val`` split, ``DATA/gt_<split>`` for any other split
+(``planning_eval.synthetic`` writes ``gt_test`` for ``test``).
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import torch
+
+import planning_eval
+import rollout
+from distill.data import render
+from distill.model import CausalLM
+from distill.tokenizer import eos_token_ids, load_tokenizer, pad_token_id
+from planning_eval.loaders import write_json, write_jsonl, write_pickle
+from planning_eval.metrics import format_table, score
+
+__all__ = ["gt_dir_for", "generate_answers", "evaluate_checkpoint", "main"]
+
+
+def gt_dir_for(data_dir: str | os.PathLike, split: str) -> Path:
+    """The eval_share ground-truth folder of a split (``gt`` for val, ``gt_<split>`` otherwise)."""
+    path = Path(data_dir) / ("gt" if split == "val" else f"gt_{split}")
+    if not path.is_dir():
+        raise FileNotFoundError(f"no ground truth for split {split!r}: {path} does not exist")
+    return path
+
+
+def generate_answers(model, tokenizer, prompts: list[str], *, max_new_tokens: int = 512,
+                     batch_size: int = 16, progress: bool = True, desc: str = "generate") -> list[str]:
+    """Greedy answers (decoded, EOS stripped) for prompt texts, in the input order."""
+    from tqdm.auto import tqdm
+
+    ids = tokenizer(prompts, add_special_tokens=False)["input_ids"]
+    order = sorted(range(len(ids)), key=lambda i: len(ids[i]))
+    eos, pad = eos_token_ids(tokenizer), pad_token_id(tokenizer)
+    answers: list[str | None] = [None] * len(ids)
+    bar = tqdm(total=len(ids), desc=desc, disable=not progress, leave=False)
+    for start in range(0, len(order), batch_size):
+        rows = order[start:start + batch_size]
+        out = rollout.generate(model, [ids[i] for i in rows], max_new_tokens=max_new_tokens,
+                               temperature=0.0, eos_token_ids=eos, pad_token_id=pad)
+        for i, completion in zip(rows, out.completions):
+            if completion and completion[-1] in eos:
+                completion = completion[:-1]
+            answers[i] = tokenizer.decode(completion, skip_special_tokens=False)
+        bar.update(len(rows))
+    bar.close()
+    return answers
+
+
+def evaluate_checkpoint(checkpoint: str | os.PathLike, data_dir: str | os.PathLike, split: str,
+                        out_dir: str | os.PathLike, *, max_new_tokens: int = 512, batch_size: int = 16,
+                        limit: int | None = None, device: str | None = None, progress: bool = True) -> dict:
+    """Generate, parse and score one checkpoint on ``DATA/<split>.json``; returns the metrics dict
+    (with ``"checkpoint"``, ``"split"`` and ``"generate_seconds"`` added)."""
+    data_dir, out_dir = Path(data_dir), Path(out_dir)
+    if limit is not None and limit < 1:
+        raise ValueError(f"limit must be >= 1, got {limit}")
+    records = planning_eval.load_messages(data_dir / f"{split}.json")
+    if limit is not None:
+        records = records[:limit]
+    for r in records:
+        if r.get("token") is None:
+            raise ValueError(f"{data_dir / f'{split}.json'}: every line needs a 'token' to be scored")
+    gt = planning_eval.load_ground_truth(gt_dir_for(data_dir, split), tokens=[r["token"] for r in records])
+
+    device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
+    tokenizer = load_tokenizer(checkpoint)
+    model = CausalLM.from_pretrained(checkpoint, dtype=dtype, device=device).eval()
+    prompts = [render(tokenizer, r["messages"])[0] for r in records]
+
+    t0 = time.perf_counter()
+    answers = generate_answers(model, tokenizer, prompts, max_new_tokens=max_new_tokens,
+                               batch_size=batch_size, progress=progress, desc=f"eval {Path(checkpoint).name}")
+    seconds = time.perf_counter() - t0
+
+    strict = {r["token"]: planning_eval.parse_trajectory(a) for r, a in zip(records, answers)}
+    lenient = {r["token"]: planning_eval.parse_trajectory_lenient(a) for r, a in zip(records, answers)}
+    tokens = [r["token"] for r in records]
+    metrics = score(strict, gt, tokens=tokens)
+    metrics_lenient = score(lenient, gt, tokens=tokens)
+    for m in (metrics, metrics_lenient):
+        m.update(checkpoint=str(checkpoint), split=split, generate_seconds=seconds)
+    metrics_lenient["parser"] = "lenient"
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_jsonl(out_dir / "answers.jsonl",
+                [{"token": t, "prompt": p, "answer": a, "parsed": strict[t] is not None}
+                 for t, p, a in zip(tokens, prompts, answers)])
+    write_pickle(out_dir / "pred.pkl", {t: v for t, v in strict.items() if v is not None})
+    write_json(out_dir / "metrics.json", metrics, indent=1)
+    write_json(out_dir / "metrics_lenient.json", metrics_lenient, indent=1)
+    return metrics
+
+
+def main(args) -> dict:
+    """``eval.py generate``: args has checkpoint, data, split, out, max_new_tokens, batch_size, limit."""
+    metrics = evaluate_checkpoint(args.checkpoint, args.data, args.split, args.out,
+                                  max_new_tokens=getattr(args, "max_new_tokens", 512),
+                                  batch_size=getattr(args, "batch_size", 16),
+                                  limit=getattr(args, "limit", None), device=getattr(args, "device", None))
+    print(format_table({Path(args.checkpoint).name: metrics}))
+    print(json.dumps({k: metrics[k] for k in ("n_frames", "format_errors", "l2_per_step")}))
+    return metrics
+
+
+if __name__ == "__main__":  # pragma: no cover - use eval.py
+    raise SystemExit("use: python eval.py generate --checkpoint CKPT --data DIR --split val --out DIR")

@@ -1,0 +1,140 @@
+"""A small Qwen-style byte-level BPE for models built from a preset, and tokenizer loading.
+
+``train_tokenizer(texts, vocab_size)`` trains, with the ``tokenizers`` library:
+  1. NFC normalisation and Qwen2/3's pre-tokenizer regex (letters, single digits ``\\p{N}``, punctuation runs, newlines),
+     so every digit is its own token, then byte-level mapping (no unknown characters);
+  2. BPE merges on the training texts up to ``vocab_size`` (the 256 bytes always included);
+  3. the special tokens ``<|endoftext|>`` (pad), ``<|im_start|>``, ``<|im_end|>`` (EOS), ``<think>``,
+     ``</think>``, and a Qwen3 chat template that renders thinking disabled: the generation prompt
+     is ``<|im_start|>assistant\\n<think>\\n\\n</think>\\n\\n``, and the last assistant turn is rendered
+     with the same empty think block before its content (what real Qwen3 renders).
+``save_tokenizer`` writes it so ``transformers.AutoTokenizer.from_pretrained(dir)`` loads it
+(tokenizer.json, tokenizer_config.json with the chat template); a checkpoint directory carries it.
+Real checkpoints bring their own tokenizer and template; ``load_tokenizer`` reads either.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from typing import Iterable
+
+__all__ = ["SPECIAL_TOKENS", "QWEN3_NOTHINK_TEMPLATE", "train_tokenizer", "save_tokenizer", "load_tokenizer",
+           "eos_token_ids", "pad_token_id", "check_same_tokenizer"]
+
+SPECIAL_TOKENS = ("<|endoftext|>", "<|im_start|>", "<|im_end|>", "<think>", "</think>")
+
+# Qwen2/Qwen3 pre-tokenization (one digit per piece).
+_QWEN_SPLIT = (r"(?i:'s|'t|'re|'ve|'m|'ll|'d)|[^\r\n\p{L}\p{N}]?\p{L}+|\p{N}| ?[^\s\p{L}\p{N}]+[\r\n]*"
+               r"|\s*[\r\n]+|\s+(?!\S)|\s+")
+
+# The parts of Qwen3's template that matter for system/user/assistant chats with thinking
+# disabled by default (``enable_thinking`` is honoured; absent means disabled here).
+QWEN3_NOTHINK_TEMPLATE = (
+    "{%- set ns = namespace(last_query=-1) -%}"
+    "{%- for m in messages -%}{%- if m['role'] == 'user' -%}{%- set ns.last_query = loop.index0 -%}{%- endif -%}"
+    "{%- endfor -%}"
+    "{%- for m in messages -%}"
+    "{%- if m['role'] == 'assistant' -%}"
+    "{{- '<|im_start|>assistant\\n' -}}"
+    "{%- if loop.index0 > ns.last_query -%}{{- '<think>\\n\\n</think>\\n\\n' -}}{%- endif -%}"
+    "{{- m['content'] + '<|im_end|>\\n' -}}"
+    "{%- else -%}"
+    "{{- '<|im_start|>' + m['role'] + '\\n' + m['content'] + '<|im_end|>\\n' -}}"
+    "{%- endif -%}"
+    "{%- endfor -%}"
+    "{%- if add_generation_prompt -%}"
+    "{{- '<|im_start|>assistant\\n' -}}"
+    "{%- if enable_thinking is not defined or enable_thinking is false -%}{{- '<think>\\n\\n</think>\\n\\n' -}}"
+    "{%- endif -%}"
+    "{%- endif -%}"
+)
+
+
+def train_tokenizer(texts: Iterable[str], vocab_size: int = 1024):
+    """Train the BPE on ``texts``; returns a ``transformers.PreTrainedTokenizerFast`` with the
+    Qwen3 no-think chat template, EOS ``<|im_end|>`` and pad ``<|endoftext|>``."""
+    from tokenizers import Regex, Tokenizer, decoders, models, normalizers, pre_tokenizers, trainers
+    from transformers import PreTrainedTokenizerFast
+
+    min_size = 256 + len(SPECIAL_TOKENS)
+    if vocab_size < min_size:
+        raise ValueError(f"vocab_size must be >= {min_size} (bytes + special tokens), got {vocab_size}")
+    tok = Tokenizer(models.BPE())
+    tok.normalizer = normalizers.NFC()  # as Qwen's tokenizer.json
+    tok.pre_tokenizer = pre_tokenizers.Sequence([
+        pre_tokenizers.Split(Regex(_QWEN_SPLIT), behavior="isolated"),
+        pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=False),
+    ])
+    tok.decoder = decoders.ByteLevel()
+    trainer = trainers.BpeTrainer(vocab_size=vocab_size, special_tokens=list(SPECIAL_TOKENS),
+                                  initial_alphabet=pre_tokenizers.ByteLevel.alphabet(), show_progress=False)
+    tok.train_from_iterator(texts, trainer=trainer)
+    fast = PreTrainedTokenizerFast(tokenizer_object=tok, eos_token="<|im_end|>", pad_token="<|endoftext|>",
+                                   clean_up_tokenization_spaces=False)
+    fast.chat_template = QWEN3_NOTHINK_TEMPLATE
+    return fast
+
+
+def save_tokenizer(tokenizer, path: str | os.PathLike) -> None:
+    """Write the tokenizer files into directory ``path`` (created); each file moved into place
+    atomically, so a reader never sees a half-written tokenizer.json."""
+    path = os.fspath(path)
+    os.makedirs(path, exist_ok=True)
+    tmp = tempfile.mkdtemp(dir=path, prefix=".tokenizer.")
+    try:
+        tokenizer.save_pretrained(tmp)
+        for name in sorted(os.listdir(tmp)):
+            os.replace(os.path.join(tmp, name), os.path.join(path, name))
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def load_tokenizer(path: str | os.PathLike):
+    """``AutoTokenizer`` from a model directory; raises ValueError when it has no chat template."""
+    from transformers import AutoTokenizer
+
+    path = os.fspath(path)
+    if not os.path.isdir(path):
+        raise FileNotFoundError(f"tokenizer directory not found: {path}")
+    try:
+        tok = AutoTokenizer.from_pretrained(path)
+    except Exception as e:  # transformers raises many types for a dir without tokenizer files
+        raise ValueError(f"{path} holds no loadable tokenizer: {e}") from None
+    if not getattr(tok, "chat_template", None):
+        raise ValueError(f"tokenizer in {path} has no chat template")
+    return tok
+
+
+def _token_id(tokenizer, token: str) -> int | None:
+    tid = tokenizer.convert_tokens_to_ids(token)
+    return None if tid is None or tid == tokenizer.unk_token_id else int(tid)
+
+
+def eos_token_ids(tokenizer) -> tuple[int, ...]:
+    """The EOS set the sampler stops on: ``<|im_end|>`` and ``<|endoftext|>`` (Qwen3: 151645, 151643)."""
+    ids = [_token_id(tokenizer, t) for t in ("<|im_end|>", "<|endoftext|>")]
+    if ids[0] is None:
+        raise ValueError("tokenizer has no <|im_end|> token (not a Qwen-style chat tokenizer)")
+    return tuple(i for i in ids if i is not None)
+
+
+def pad_token_id(tokenizer) -> int:
+    """``<|endoftext|>`` (Qwen3: 151643), else the tokenizer's own pad token."""
+    tid = _token_id(tokenizer, "<|endoftext|>")
+    if tid is None:
+        tid = tokenizer.pad_token_id
+    if tid is None:
+        raise ValueError("tokenizer has neither <|endoftext|> nor a pad token")
+    return int(tid)
+
+
+def check_same_tokenizer(a, b, names=("teacher", "student")) -> None:
+    """Raise ValueError when two tokenizers map text to different ids (vocab or special tokens)."""
+    va, vb = a.get_vocab(), b.get_vocab()
+    if va != vb:
+        only_a = len(set(va.items()) - set(vb.items()))
+        raise ValueError(f"{names[0]} and {names[1]} tokenizers differ ({len(va)} vs {len(vb)} tokens, "
+                         f"{only_a} entries of the {names[0]}'s vocabulary differ)")
+    if eos_token_ids(a) != eos_token_ids(b):
+        raise ValueError(f"{names[0]} and {names[1]} tokenizers have different EOS ids")

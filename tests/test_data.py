@@ -1,0 +1,62 @@
+"""distill.data: Qwen3 no-think rendering, answer-only labels, limits, collation."""
+import json
+
+import pytest
+import torch
+
+from distill.data import collate, load_examples, read_messages
+from distill.tokenizer import train_tokenizer
+from distill_helpers import HAND_WRITTEN, synthetic_data, write_jsonl
+
+
+@pytest.fixture(scope="module")
+def tok():
+    return train_tokenizer([m["content"] for r in HAND_WRITTEN for m in r["messages"]] * 5, 400)
+
+
+def test_labels_cover_only_the_answer_and_eos(tmp_path, tok):
+    path = write_jsonl(str(tmp_path / "train.json"), HAND_WRITTEN)
+    exs = load_examples(path, tok, max_prompt_tokens=1000, max_answer_tokens=1000)
+    assert [e.token for e in exs] == ["a" * 32, "b" * 32] and [e.index for e in exs] == [0, 1]
+    for e, rec in zip(exs, HAND_WRITTEN):
+        sys_, user, ans = (m["content"] for m in rec["messages"])
+        assert tok.decode(e.prompt_ids) == (f"<|im_start|>system\n{sys_}<|im_end|>\n<|im_start|>user\n{user}"
+                                            "<|im_end|>\n<|im_start|>assistant\n<think>\n\n</think>\n\n")
+        assert tok.decode(e.answer_ids) == ans + "<|im_end|>"
+        assert e.answer_ids[-1] == tok.convert_tokens_to_ids("<|im_end|>")
+
+
+def test_synthetic_files_load(tok):
+    exs = load_examples(f"{synthetic_data()}/train.json", tok, max_prompt_tokens=4096, max_answer_tokens=512)
+    assert len(exs) == 16 and all(tok.decode(e.answer_ids).startswith("Thoughts:") for e in exs)
+    assert all("Trajectory:\n[(" in tok.decode(e.answer_ids) for e in exs)
+
+
+def test_limits_are_errors_naming_the_example(tmp_path, tok):
+    path = write_jsonl(str(tmp_path / "train.json"), HAND_WRITTEN)
+    with pytest.raises(ValueError, match=r"example 0 \(token a{32}\): prompt has \d+ tokens"):
+        load_examples(path, tok, max_prompt_tokens=10, max_answer_tokens=1000)
+    with pytest.raises(ValueError, match="answer has"):
+        load_examples(path, tok, max_prompt_tokens=1000, max_answer_tokens=5)
+
+
+def test_malformed_files(tmp_path):
+    p = tmp_path / "bad.json"
+    p.write_text('{"messages": [{"role": "user", "content": "x"}, {"role": "assistant", "content": "y"}]}\n{oops\n')
+    with pytest.raises(ValueError, match="bad.json:2"):
+        read_messages(str(p))
+    p.write_text(json.dumps({"messages": [{"role": "user", "content": "x"}]}) + "\n")
+    with pytest.raises(ValueError, match="messages"):
+        read_messages(str(p))
+    with pytest.raises(FileNotFoundError):
+        read_messages(str(tmp_path / "none.json"))
+
+
+def test_collate_matches_the_rollout_layout():
+    tokens, attn, comp = collate([[5, 6, 7], [8]], [[1, 2], [3, 4, 9]], pad_id=0)
+    assert tokens.tolist() == [[5, 6, 7, 1, 2, 0], [0, 0, 8, 3, 4, 9]]
+    assert attn.tolist() == [[1, 1, 1, 1, 1, 0], [0, 0, 1, 1, 1, 1]]
+    assert comp.tolist() == [[0, 0, 0, 1, 1, 0], [0, 0, 0, 1, 1, 1]]
+    assert tokens.dtype == torch.long and attn.dtype == torch.bool
+    with pytest.raises(ValueError, match="as many"):
+        collate([[1]], [], 0)

@@ -1,0 +1,120 @@
+"""FSDP2 training across ranks (benchmarks.md D1, D2), gloo on CPU.
+
+D1: ``torchrun --nproc_per_node 2`` vs one process on the same global batch (4 sequences, micro-batch
+1: accumulation 4 in one process, 2 per rank), 3 steps: parameters equal within 1e-6 for sft, gkd
+(the coins are a function of (seed, step, group), so both runs flip the same ones) and rl.
+The teacher replicated (default) and FSDP-sharded (``model.teacher_fsdp``) give the same result.
+D2: the all-gathers of one rollout = one per FSDP unit, independent of the number of new tokens.
+This file is also the worker script that torchrun runs (``--worker OUT DATA TEACHER``).
+"""
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import tempfile
+
+import pytest
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from distill_helpers import fixture_data, sft_teacher, tiny_cfg  # noqa: E402
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+METHODS = ("sft", "gkd", "rl")
+
+
+def d1_cfg(method, data, out, teacher):
+    return tiny_cfg(method, data, out, model="tiny-student", teacher=None if method == "sft" else teacher, steps=3,
+                    micro_batch_size=1, lr=5e-4)
+
+
+def count_rollout_all_gathers(max_new_tokens: int) -> tuple[int, int]:
+    """(all-gathers during one gather + rollout, FSDP units) for a sharded tiny student."""
+    import torch
+    import torch.distributed as dist
+
+    import rollout
+    from distill import distributed as dd
+    from distill.model import CausalLM
+    from distill.presets import model_preset
+
+    model = dd.shard_model(CausalLM(model_preset("tiny-student", 256), seed=0))
+    copy = CausalLM(model.config)
+    calls = [0]
+    names = [n for n in ("all_gather_single", "all_gather_into_tensor", "all_gather") if hasattr(dist, n)]
+    originals = {n: getattr(dist, n) for n in names}
+
+    def counting(fn):
+        def wrapper(*args, **kwargs):
+            calls[0] += 1
+            return fn(*args, **kwargs)
+        return wrapper
+
+    for n in names:
+        setattr(dist, n, counting(originals[n]))
+    try:
+        dd.gather_for_inference(model, copy)
+        with torch.inference_mode():
+            rollout.generate(copy, [[1, 2, 3], [4, 5]], max_new_tokens=max_new_tokens, temperature=0.9, seed=0)
+    finally:
+        for n in names:
+            setattr(dist, n, originals[n])
+    return calls[0], len(dd.fsdp_units(model))
+
+
+def worker(out, data, teacher):
+    import torch.distributed as dist
+
+    from distill.trainer import train
+
+    for method in METHODS:
+        train(d1_cfg(method, data, os.path.join(out, method), teacher))
+    cfg = d1_cfg("gkd", data, os.path.join(out, "gkd_sharded_teacher"), teacher)
+    train(dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, teacher_fsdp=True)))
+    counts = {n: count_rollout_all_gathers(n) for n in (4, 16)}
+    if dist.get_rank() == 0:
+        with open(os.path.join(out, "d2.json"), "w") as f:
+            json.dump(counts, f)
+    dist.destroy_process_group()
+
+
+@pytest.mark.slow
+def test_two_ranks_equal_one_process_and_one_gather_per_unit():
+    from safetensors.torch import load_file
+
+    from distill.trainer import train
+
+    data, teacher = fixture_data(), sft_teacher()
+    out2 = tempfile.mkdtemp(prefix="dd_d1_2_")
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                             os.path.abspath(__file__), "--worker", out2, data, teacher], cwd=ROOT, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    single = {}
+    for method in METHODS:  # the one-process runs, while the ranks work
+        out1 = tempfile.mkdtemp(prefix=f"dd_d1_1_{method}_")
+        single[method] = (train(d1_cfg(method, data, out1, teacher)), out1)
+    log, _ = proc.communicate(timeout=300)
+    assert proc.returncode == 0, log[-4000:]
+    for method, run2 in [(m, m) for m in METHODS] + [("gkd", "gkd_sharded_teacher")]:
+        hist, out1 = single[method]
+        a = load_file(os.path.join(out1, "step_3", "model.safetensors"))
+        b = load_file(os.path.join(out2, run2, "step_3", "model.safetensors"))
+        diff = max((a[k] - b[k]).abs().max().item() for k in a)
+        print(f"D1 {run2}: max |param diff| = {diff:.2e}")
+        assert diff < 1e-6, (method, diff)
+        with open(os.path.join(out2, run2, "metrics.jsonl")) as f:
+            hist2 = [json.loads(line) for line in f]
+        assert [round(r["loss"], 5) for r in hist] == [round(r["loss"], 5) for r in hist2]
+        assert [r["on_policy"] for r in hist] == [r["on_policy"] for r in hist2]
+    with open(os.path.join(out2, "d2.json")) as f:
+        d2 = json.load(f)
+    (short, units), (long, _) = d2["4"], d2["16"]
+    assert units == 4 and short == units and long == units  # 3 decoder blocks + the root
+
+
+if __name__ == "__main__":
+    if len(sys.argv) == 5 and sys.argv[1] == "--worker":
+        worker(*sys.argv[2:])
+    else:
+        raise SystemExit(__doc__)

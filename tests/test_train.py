@@ -1,0 +1,240 @@
+"""train.py / distill.trainer end to end on the tiny preset (CPU, seconds).
+
+Golden losses: tests/golden/{sft,gkd,rl}_tiny.txt hold the first steps' losses (``step value``).
+Regenerate them after an intended change of the numerics with
+    OMP_NUM_THREADS=1 python tests/test_train.py --regenerate-golden
+"""
+import dataclasses
+import functools
+import math
+import os
+import sys
+import tempfile
+
+import pytest
+import torch
+
+sys.path.insert(0, os.path.dirname(__file__))
+from distill_helpers import fixture_data, sft_run, sft_teacher, tiny_cfg  # noqa: E402
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+GOLDEN = os.path.join(os.path.dirname(os.path.abspath(__file__)), "golden")
+
+
+@functools.lru_cache(maxsize=None)
+def run(method: str, steps: int = 4, model: str | None = None, **overrides):
+    """A tiny run of ``steps`` steps with a checkpoint every 2 steps: (history, run dir)."""
+    from distill.trainer import train
+
+    if method == "sft" and steps == 4 and model is None and not overrides:
+        return sft_run()
+    out = tempfile.mkdtemp(prefix=f"dd_{method}_")
+    teacher = None if method == "sft" else sft_teacher()
+    cfg = tiny_cfg(method, fixture_data(), out, teacher=teacher, steps=steps,
+                   model=model or ("tiny-student" if method != "sft" else "tiny-teacher"))
+    cfg = dataclasses.replace(cfg, checkpoint=dataclasses.replace(cfg.checkpoint, every_steps=2), **overrides)
+    return train(cfg), out
+
+
+def read_golden(name):
+    with open(os.path.join(GOLDEN, name)) as f:
+        return {int(s): float(v) for s, v in (line.split() for line in f if line.strip())}
+
+
+@pytest.mark.parametrize("method", ["sft", "gkd", "rl"])
+def test_golden_losses(method):
+    history, _ = run(method)
+    golden = read_golden(f"{method}_tiny.txt")
+    assert sorted(golden) == [1, 2, 3, 4]
+    for rec in history:
+        assert math.isclose(rec["loss"], golden[rec["step"]], rel_tol=1e-4, abs_tol=1e-6), (rec["step"], rec["loss"])
+
+
+def test_sft_loss_falls_and_metrics_are_logged():
+    history, out = run("sft", steps=8, model="tiny-student")
+    losses = [r["loss"] for r in history]
+    assert losses[-1] < losses[0] - 1.0, losses
+    lines = open(os.path.join(out, "metrics.jsonl")).read().splitlines()
+    assert len(lines) == 8
+    for key in ("loss", "kl_estimate", "on_policy", "tokens_per_s", "t_rollout", "t_teacher", "t_student",
+                "t_optim", "lr", "grad_norm"):
+        assert key in history[0]
+    assert os.path.isfile(os.path.join(out, "epoch_2", "run_config.json"))  # 4 steps per epoch
+
+
+def val_jsd(student_dir, teacher_dir):
+    """Mean per-token JSD(beta=0.5) of student vs teacher on the held-out answers."""
+    import losses
+    from distill.data import collate, load_examples
+    from distill.model import CausalLM
+    from distill.tokenizer import load_tokenizer
+
+    tok = load_tokenizer(teacher_dir)
+    exs = load_examples(os.path.join(fixture_data(), "val.json"), tok, max_prompt_tokens=2048, max_answer_tokens=512)
+    tokens, attn, comp = collate([list(e.prompt_ids) for e in exs], [list(e.answer_ids) for e in exs], 0)
+    s, t = CausalLM.from_pretrained(student_dir), CausalLM.from_pretrained(teacher_dir)
+    with torch.no_grad():
+        return float(losses.fused_linear_jsd(s.hidden_states(tokens, attn)[:, :-1], s.lm_head_weight,
+                                             t.hidden_states(tokens, attn)[:, :-1], t.lm_head_weight, comp[:, 1:]))
+
+
+def test_gkd_lowers_held_out_jsd_and_logs_on_policy_quantities():
+    from distill.checkpoint import save_checkpoint
+    from distill.config import RunConfig
+    from distill.model import CausalLM
+    from distill.presets import model_preset
+    from distill.tokenizer import load_tokenizer
+
+    history, out = run("gkd", steps=8)
+    teacher = sft_teacher()
+    init = os.path.join(out, "init")  # the same init the run started from
+    vocab = CausalLM.from_pretrained(teacher).config.vocab_size
+    student0 = CausalLM(model_preset("tiny-student", vocab), seed=0)
+    save_checkpoint(init, model_state=student0.state_dict(), model_config=student0.config,
+                    tokenizer=load_tokenizer(teacher), run_config=RunConfig())
+    before, after = val_jsd(init, teacher), val_jsd(os.path.join(out, "epoch_2"), teacher)
+    assert after < 0.8 * before, (before, after)
+    on = [r for r in history if r["on_policy"] > 0]
+    assert on and all(r["logprob_gap_mean"] < 1e-4 for r in on)  # sampler == trainer (fp32)
+    assert all(0.0 <= r["on_policy"] <= 1.0 for r in history)
+
+
+def test_checkpoint_loads_in_transformers_with_equal_logits():
+    from transformers import AutoModelForCausalLM, AutoTokenizer
+
+    from distill.model import CausalLM
+
+    path = sft_teacher()
+    hf = AutoModelForCausalLM.from_pretrained(path, dtype=torch.float32).eval()
+    ours = CausalLM.from_pretrained(path)
+    tok = AutoTokenizer.from_pretrained(path)
+    ids = tok("Trajectory:\n[(0.01,0.74), (0.03,1.58)]", return_tensors="pt")["input_ids"]
+    with torch.no_grad():
+        diff = (hf(ids).logits - ours(ids)).abs().max().item()
+    assert diff < 1e-5, diff
+    assert tok.apply_chat_template([{"role": "user", "content": "x"}], tokenize=False, add_generation_prompt=True) \
+        .endswith("<|im_start|>assistant\n<think>\n\n</think>\n\n")
+
+
+def test_resume_equals_uninterrupted():
+    from distill.trainer import train
+
+    full, out = run("gkd")
+    cfg = tiny_cfg("gkd", fixture_data(), tempfile.mkdtemp(prefix="dd_resume_"), teacher=sft_teacher(), steps=4)
+    cfg = dataclasses.replace(cfg, checkpoint=dataclasses.replace(cfg.checkpoint, every_steps=2))
+    resumed = train(cfg, resume=os.path.join(out, "step_2"))
+    assert [r["step"] for r in resumed] == [3, 4]
+    for a, b in zip(full[2:], resumed):
+        assert a["loss"] == pytest.approx(b["loss"], rel=1e-6, abs=1e-9)
+    from safetensors.torch import load_file
+    pa, pb = (load_file(os.path.join(d, "epoch_1", "model.safetensors")) for d in (out, cfg.out))
+    assert max((pa[k] - pb[k]).abs().max().item() for k in pa) < 1e-6
+    assert train(cfg, resume=out) == []  # a run directory resumes from its latest checkpoint: step 4, done
+    bad = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, lr=0.5))
+    with pytest.raises(ValueError, match=r"another config \(fields \['train.lr'\]"):
+        train(bad, resume=os.path.join(out, "step_2"))
+
+
+def test_clear_errors(tmp_path, capsys):
+    from distill.trainer import train
+
+    data = fixture_data()
+    with pytest.raises(ValueError, match="not a model directory"):
+        train(tiny_cfg("gkd", data, str(tmp_path / "a"), teacher=str(tmp_path)))
+    with pytest.raises(ValueError, match="needs a teacher"):
+        train(tiny_cfg("rl", data, str(tmp_path / "b")))
+    # a student whose tokenizer differs from the teacher's
+    other = tempfile.mkdtemp(prefix="dd_other_")
+    other_cfg = tiny_cfg("sft", data, other, model="tiny-student", steps=1)
+    train(dataclasses.replace(other_cfg, data=dataclasses.replace(other_cfg.data, tokenizer_vocab_size=300)))
+    with pytest.raises(ValueError, match="tokenizers differ"):
+        train(tiny_cfg("gkd", data, str(tmp_path / "c"), model=os.path.join(other, "step_1"), teacher=sft_teacher()))
+    # same tokenizer, different vocab_size
+    from distill.checkpoint import save_checkpoint
+    from distill.config import RunConfig
+    from distill.model import CausalLM
+    from distill.presets import model_preset
+    from distill.tokenizer import load_tokenizer
+
+    vocab = CausalLM.from_pretrained(sft_teacher()).config.vocab_size
+    wide = CausalLM(model_preset("tiny-student", vocab + 64), seed=0)
+    save_checkpoint(str(tmp_path / "wide"), model_state=wide.state_dict(), model_config=wide.config,
+                    tokenizer=load_tokenizer(sft_teacher()), run_config=RunConfig())
+    with pytest.raises(ValueError, match="vocabularies differ"):
+        train(tiny_cfg("rl", data, str(tmp_path / "f"), model=str(tmp_path / "wide"), teacher=sft_teacher()))
+
+    sys.path.insert(0, ROOT)
+    import train as train_script
+
+    for argv, match in [(["--method", "dpo"], "unknown method 'dpo'"),
+                        (["--method", "sft", "--train.lrr=1"], "train.lrr"),
+                        (["--method", "sft", "--config", "huge"], "unknown config preset")]:
+        with pytest.raises(SystemExit):
+            train_script.parse_args(argv + ["--data", data, "--model", "tiny-student", "--out", str(tmp_path / "d")])
+        assert match in capsys.readouterr().err
+
+
+def _params(path):
+    from safetensors.torch import load_file
+    return load_file(os.path.join(path, "model.safetensors"))
+
+
+def test_global_token_normalisation_does_not_depend_on_the_split():
+    """Same global batch, micro-batch 1 x 4 vs 2 x 2: equal under global normalisation, not under legacy."""
+    from distill.trainer import train
+
+    outs = {}
+    for norm in ("global", "legacy"):
+        for micro in (1, 2):
+            out = tempfile.mkdtemp(prefix=f"dd_split_{norm}{micro}_")
+            train(tiny_cfg("sft", fixture_data(), out, model="tiny-student", steps=2, micro_batch_size=micro,
+                           lr=5e-4, loss_norm=norm))
+            outs[norm, micro] = _params(os.path.join(out, "step_2"))
+    diff = {n: max((outs[n, 1][k] - outs[n, 2][k]).abs().max().item() for k in outs[n, 1])
+            for n in ("global", "legacy")}
+    assert diff["global"] < 1e-6 and diff["legacy"] > 1e-5, diff
+
+
+def test_seq_kd_and_fraction_mixing_run():
+    from distill.trainer import train
+
+    out = tempfile.mkdtemp(prefix="dd_seqkd_")
+    cfg = tiny_cfg("gkd", fixture_data(), out, teacher=sft_teacher(), steps=2)
+    cfg = dataclasses.replace(cfg, gkd=dataclasses.replace(cfg.gkd, seq_kd=True, mixing="fraction", lmbda=0.25,
+                                                           beta=1.0))
+    history = train(cfg)
+    assert [r["on_policy"] for r in history] == [0.25, 0.25]
+    # off-policy rows are teacher samples of at most max_new_tokens: far fewer tokens than the answers
+    assert all(r["valid_tokens"] <= 4 * 12 for r in history)
+    assert all(math.isfinite(r["loss"]) and r["loss"] >= 0 for r in history)
+
+
+@pytest.mark.gpu
+def test_bf16_mixed_precision_gkd_step_on_gpu():
+    from distill.trainer import train
+
+    out = tempfile.mkdtemp(prefix="dd_gpu_")
+    cfg = tiny_cfg("gkd", fixture_data(), out, teacher=sft_teacher(), steps=2)
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, precision="auto", device="cuda"))
+    history = train(cfg)
+    cpu, _ = run("gkd")
+    for a, b in zip(history, cpu):
+        assert math.isfinite(a["loss"]) and abs(a["loss"] - b["loss"]) < 0.5 * abs(b["loss"]) + 0.01
+    p = _params(os.path.join(out, "step_2"))
+    assert all(v.dtype == torch.float32 for v in p.values())  # fp32 master weights
+
+
+def regenerate_golden():
+    os.makedirs(GOLDEN, exist_ok=True)
+    for method in ("sft", "gkd", "rl"):
+        history, _ = run(method)
+        with open(os.path.join(GOLDEN, f"{method}_tiny.txt"), "w") as f:
+            f.writelines(f"{r['step']} {r['loss']:.8g}\n" for r in history)
+        print(method, [round(r["loss"], 6) for r in history])
+
+
+if __name__ == "__main__":
+    if sys.argv[1:] == ["--regenerate-golden"]:
+        regenerate_golden()
+    else:
+        raise SystemExit(__doc__)
