@@ -28,7 +28,7 @@ def main(argv=None):
     p.add_argument("--lmbda", type=float, default=1.0)
     p.add_argument("--num-train", type=int, default=32)
     p.add_argument("--batched-rollout", action="store_true",
-                   help="one rollout.generate call per step (sampling.per_example_seed=false) instead of one per row")
+                   help="one seed per (step, rank) call (sampling.per_example_seed=false) instead of one per row")
     args = p.parse_args(argv)
 
     import torch
@@ -77,7 +77,7 @@ def main(argv=None):
         print(f"| {name} | {means[k]:.3f} | {means[k] / step:.1%} |")
     print(f"| step | {step:.3f} | 100% |")
     print(json.dumps({"bench": "train_step", "device": device, "steps": len(history),
-                      "rollout_mode": "batched" if args.batched_rollout else "per_row", "t_step": round(step, 4),
+                      "rollout_mode": "one_seed" if args.batched_rollout else "per_row_seeds", "t_step": round(step, 4),
                       **{k: round(v, 4) for k, v in means.items()},
                       "rollout_share": round(means["t_rollout"] / step, 4),
                       "on_policy": statistics.mean(r["on_policy"] for r in history),

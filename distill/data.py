@@ -11,8 +11,11 @@ Contract:
     ``answer_ids`` = the answer's tokens plus the closing ``<|im_end|>`` (the EOS the sampler stops
     on): exactly the span a rollout from the prompt produces, and exactly what is supervised.
   * A prompt or answer over its limit raises ValueError naming the example; nothing is truncated.
-  * ``collate(prompts, completions, pad_id)`` builds the layout ``rollout.generate`` returns:
-    left-padded prompts then right-padded completions, with attention and completion masks.
+  * ``collate(prompts, completions, pad_id)`` builds the training layout: each row is its prompt
+    followed by its completion from column 0, right-padded, with attention and completion masks.
+    (Right padding makes every row a valid prefix, so the model runs the fast causal attention
+    kernel with positions 0..L-1, exactly the positions the rollout used; an explicit
+    left-padding mask is several times slower on CPU.)
 
 Deliberate deviations:
   1. The ``\\n`` the template writes after the final ``<|im_end|>`` is dropped (it is never
@@ -108,26 +111,32 @@ def load_examples(path: str | os.PathLike, tokenizer, *, max_prompt_tokens: int,
     return out
 
 
-def collate(prompts: list[list[int]], completions: list[list[int]], pad_id: int):
-    """Left-pad prompts, right-pad completions (the ``rollout.Rollout`` layout).
+def collate(prompts: list[list[int]], completions: list[list[int]], pad_id: int, *, multiple: int = 64):
+    """Prompt + completion per row from column 0, right-padded (see the module docstring).
 
-    Returns tokens (B, P+C) long, attention_mask (B, P+C) bool, completion_mask (B, P+C) bool,
-    where P / C are the longest prompt / completion.
+    Returns tokens (B, L) long, attention_mask (B, L) bool, completion_mask (B, L) bool, where L is
+    the longest prompt + completion (at least one completion column) rounded up to ``multiple``.
+    The rounding is for reproducibility: the CPU attention kernel's block sizes follow the
+    sequence length, so a row's values change in the last bits with the padded length unless it
+    is a multiple of 64; with it, a row computes the same bits in any micro-batch, which is what
+    makes a run independent of how its batch is split (D1).
     """
+    if multiple < 1:
+        raise ValueError(f"collate: multiple must be >= 1, got {multiple}")
     if len(prompts) != len(completions) or not prompts:
         raise ValueError(f"collate: need as many prompts as completions (> 0), got {len(prompts)} and "
                          f"{len(completions)}")
-    P = max(len(p) for p in prompts)
-    C = max(max(len(c) for c in completions), 1)
+    L = max(len(p) + max(len(c), 1) for p, c in zip(prompts, completions))
+    L = -(-L // multiple) * multiple
     B = len(prompts)
-    tokens = torch.full((B, P + C), pad_id, dtype=torch.long)
-    attn = torch.zeros((B, P + C), dtype=torch.bool)
-    comp = torch.zeros((B, P + C), dtype=torch.bool)
+    tokens = torch.full((B, L), pad_id, dtype=torch.long)
+    attn = torch.zeros((B, L), dtype=torch.bool)
+    comp = torch.zeros((B, L), dtype=torch.bool)
     for b, (p, c) in enumerate(zip(prompts, completions)):
         if not p:
             raise ValueError(f"collate: prompt {b} is empty")
-        tokens[b, P - len(p):P] = torch.tensor(p, dtype=torch.long)
-        tokens[b, P:P + len(c)] = torch.tensor(c, dtype=torch.long)
-        attn[b, P - len(p):P + len(c)] = True
-        comp[b, P:P + len(c)] = True
-    return tokens, attn, comp  # (B, P+C) each
+        n = len(p) + len(c)
+        tokens[b, :n] = torch.tensor(list(p) + list(c), dtype=torch.long)
+        attn[b, :n] = True
+        comp[b, len(p):n] = True
+    return tokens, attn, comp  # (B, L) each

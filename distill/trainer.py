@@ -22,9 +22,12 @@ Deliberate deviations:
      or on the world size); ``train.loss_norm=legacy`` restores TRL's per-micro-batch mean divided
      by the accumulation steps.
   2. FSDP2 averages gradients over ranks, so each rank's loss is multiplied by the world size.
-  3. With ``sampling.per_example_seed`` every on-policy row is sampled by its own
-     ``rollout.generate`` call (that call takes one seed); this makes the tokens independent of
-     the world size and of micro-batching, at the cost of batch-1 decoding.
+  3. With ``sampling.per_example_seed`` (default) a rank's on-policy rows are sampled in one
+     batched ``rollout.generate`` call with one seed per row, f(seed, step, example): each row's
+     tokens are those of the row sampled alone, so they do not depend on the world size or on
+     micro-batching. Off, one seed per (step, rank) call: faster on GPU, not rank-invariant.
+  4. Training batches are right-padded (``distill.data.collate``): every row a valid prefix, so the
+     model runs unmasked causal attention, ~7x faster on CPU than an explicit padding mask.
 """
 from __future__ import annotations
 
@@ -195,17 +198,18 @@ def train(cfg: RunConfig, *, resume: str | None = None) -> list[dict]:
                 dd.gather_for_inference(teacher, teacher_infer)
             with torch.inference_mode():
                 for model, rows, salt in jobs:
-                    groups = ([[r] for r in rows] if samp.per_example_seed else [rows] if rows else [])
-                    for g in groups:
-                        seed = (derive_seed(g[0].seed, salt) if samp.per_example_seed
-                                else derive_seed(cfg.seed, 0xB47C, step, d.rank, salt))
-                        ro = rollout.generate(model, [list(examples[r.example].prompt_ids) for r in g],
-                                              max_new_tokens=samp.max_new_tokens, temperature=samp.temperature,
-                                              top_p=samp.top_p, top_k=samp.top_k, eos_token_ids=eos,
-                                              pad_token_id=pad, seed=seed)
-                        for b, r in enumerate(g):
-                            m = ro.completion_mask[b]
-                            sampled[r.position] = (ro.tokens[b][m].tolist(), ro.logprobs[b][m].tolist())
+                    if not rows:
+                        continue
+                    # one batched call; per-row seeds make each row's tokens those of the row alone
+                    seed = ([derive_seed(r.seed, salt) for r in rows] if samp.per_example_seed
+                            else derive_seed(cfg.seed, 0xB47C, step, d.rank, salt))
+                    ro = rollout.generate(model, [list(examples[r.example].prompt_ids) for r in rows],
+                                          max_new_tokens=samp.max_new_tokens, temperature=samp.temperature,
+                                          top_p=samp.top_p, top_k=samp.top_k, eos_token_ids=eos,
+                                          pad_token_id=pad, seed=seed)
+                    for b, r in enumerate(rows):
+                        m = ro.completion_mask[b]
+                        sampled[r.position] = (ro.tokens[b][m].tolist(), ro.logprobs[b][m].tolist())
             student.train(was_training)
         t_rollout = _sync(d.device) - t0
 

@@ -52,11 +52,13 @@ def test_malformed_files(tmp_path):
         read_messages(str(tmp_path / "none.json"))
 
 
-def test_collate_matches_the_rollout_layout():
-    tokens, attn, comp = collate([[5, 6, 7], [8]], [[1, 2], [3, 4, 9]], pad_id=0)
-    assert tokens.tolist() == [[5, 6, 7, 1, 2, 0], [0, 0, 8, 3, 4, 9]]
-    assert attn.tolist() == [[1, 1, 1, 1, 1, 0], [0, 0, 1, 1, 1, 1]]
-    assert comp.tolist() == [[0, 0, 0, 1, 1, 0], [0, 0, 0, 1, 1, 1]]
+def test_collate_packs_rows_from_column_zero_right_padded():
+    tokens, attn, comp = collate([[5, 6, 7], [8]], [[1, 2], [3, 4, 9]], pad_id=0, multiple=1)
+    assert tokens.tolist() == [[5, 6, 7, 1, 2], [8, 3, 4, 9, 0]]
+    assert attn.tolist() == [[1, 1, 1, 1, 1], [1, 1, 1, 1, 0]]
+    assert comp.tolist() == [[0, 0, 0, 1, 1], [0, 1, 1, 1, 0]]
     assert tokens.dtype == torch.long and attn.dtype == torch.bool
+    tokens, attn, comp = collate([[5, 6, 7], [8]], [[1, 2], [3, 4, 9]], pad_id=0)  # length rounded up to 64
+    assert tokens.shape == (2, 64) and not attn[:, 5:].any() and tokens[0, :5].tolist() == [5, 6, 7, 1, 2]
     with pytest.raises(ValueError, match="as many"):
         collate([[1]], [], 0)

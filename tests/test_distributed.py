@@ -23,9 +23,17 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 METHODS = ("sft", "gkd", "rl")
 
 
+# AdamW's first update is lr * g / (|g| + eps): at g ~ 0 its slope is lr / eps. With eps = 1e-8 the
+# last-bit differences of summing the same gradients in another order (~1e-10, e.g. 4 local micro-
+# batches vs 2 per rank plus a reduce-scatter) become ~1e-6 in the parameters, whatever the code
+# does. eps = 1e-6 keeps that rounding at ~1e-7, while a real distribution bug (a sum where a mean
+# belongs, a missed micro-batch, a wrong token count) moves parameters by O(lr) = 5e-4.
+D1_EPS = 1e-6
+
+
 def d1_cfg(method, data, out, teacher):
     return tiny_cfg(method, data, out, model="tiny-student", teacher=None if method == "sft" else teacher, steps=3,
-                    micro_batch_size=1, lr=5e-4)
+                    micro_batch_size=1, lr=5e-4, eps=D1_EPS)
 
 
 def count_rollout_all_gathers(max_new_tokens: int) -> tuple[int, int]:

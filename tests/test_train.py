@@ -187,8 +187,9 @@ def test_global_token_normalisation_does_not_depend_on_the_split():
     for norm in ("global", "legacy"):
         for micro in (1, 2):
             out = tempfile.mkdtemp(prefix=f"dd_split_{norm}{micro}_")
+            # eps 1e-6: see tests/test_distributed.py (Adam amplifies summation-order rounding at eps 1e-8)
             train(tiny_cfg("sft", fixture_data(), out, model="tiny-student", steps=2, micro_batch_size=micro,
-                           lr=5e-4, loss_norm=norm))
+                           lr=5e-4, loss_norm=norm, eps=1e-6))
             outs[norm, micro] = _params(os.path.join(out, "step_2"))
     diff = {n: max((outs[n, 1][k] - outs[n, 2][k]).abs().max().item() for k in outs[n, 1])
             for n in ("global", "legacy")}
