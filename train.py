@@ -1,6 +1,9 @@
 """Train a planner: ``python train.py --method {sft,gkd,rl} --config PRESET --data DIR --model PRESET_OR_CKPT
 [--teacher CKPT] --out RUN [--resume DIR] [--section.field=value ...]`` (also under torchrun).
 
+``--dry-run [--world-size N]`` builds the configured models on the meta device and prints parameter
+counts, the FSDP layout and a per-GPU memory estimate (distill/dryrun.py), without weights or a GPU.
+
 Outputs: ``RUN/epoch_<k>/`` (and ``RUN/step_<n>/``) HF model directories with the tokenizer,
 ``run_config.json`` and the resume state; ``RUN/metrics.jsonl``. See distill/trainer.py.
 """
@@ -17,28 +20,36 @@ def parse_args(argv=None):
                                 epilog="Any --section.field=value overrides a config field (see distill/config.py).")
     p.add_argument("--method", required=True, help=f"one of {list(METHODS)}")
     p.add_argument("--config", default="tiny", help=f"run preset: {list(RUN_PRESETS)}")
-    p.add_argument("--data", required=True, help="directory with train.json (planning_eval.synthetic layout)")
+    p.add_argument("--data", default=None, help="directory with train.json (planning_eval.synthetic layout)")
     p.add_argument("--model", required=True, help="student: model preset name or HF model directory")
     p.add_argument("--teacher", default=None, help="teacher checkpoint directory (gkd, rl)")
-    p.add_argument("--out", required=True, help="run directory")
+    p.add_argument("--out", default=None, help="run directory")
     p.add_argument("--resume", default=None, help="checkpoint (or run) directory to continue")
+    p.add_argument("--dry-run", action="store_true", help="print parameters, FSDP layout and memory; train nothing")
+    p.add_argument("--world-size", type=int, default=8, help="GPUs the dry run plans for")
     args, overrides = p.parse_known_args(argv)
     if args.method not in METHODS:
         p.error(f"unknown method {args.method!r}: expected one of {list(METHODS)}")
+    if not args.dry_run and (args.data is None or args.out is None):
+        p.error("--data and --out are required (except with --dry-run)")
     try:
         cfg = build_preset(args.config, args.method, student=args.model, teacher=args.teacher)
-        cfg = dataclasses.replace(cfg, out=args.out, data=dataclasses.replace(cfg.data, path=args.data))
+        cfg = dataclasses.replace(cfg, out=args.out or "", data=dataclasses.replace(cfg.data, path=args.data or ""))
         cfg = apply_overrides(cfg, overrides)
     except ValueError as e:
         p.error(str(e))
-    return cfg, args.resume
+    return cfg, args
 
 
 def main(argv=None):
+    cfg, args = parse_args(argv)
+    if args.dry_run:
+        from distill.dryrun import dry_run
+
+        return dry_run(cfg, world_size=args.world_size)
     from distill.trainer import main_entry
 
-    cfg, resume = parse_args(argv)
-    main_entry(cfg, resume=resume)
+    return main_entry(cfg, resume=args.resume)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,91 @@
+"""distill.pipeline (the main job) on the smoke recipe, and the paper-scale dry run."""
+import json
+import os
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    from distill.pipeline import RECIPES, run_pipeline
+
+    out = tmp_path_factory.mktemp("smoke")
+    logs = []
+    report = run_pipeline(RECIPES["smoke"], out, log=logs.append)
+    return out, report, logs
+
+
+@pytest.mark.slow
+def test_smoke_recipe_runs_every_stage_and_reports_every_row(smoke_run):
+    from distill.pipeline import ROW_NAMES, STAGES
+
+    out, report, logs = smoke_run
+    for stage in STAGES[:-1]:  # the report itself is not a stage marker
+        marker = out / "stages" / f"{stage}.json"
+        assert marker.is_file(), stage
+        assert json.loads(marker.read_text())["seconds"] >= 0
+    on_disk = json.loads((out / "report.json").read_text())
+    assert [r["name"] for r in on_disk["rows"]] == list(ROW_NAMES) == [r["name"] for r in report["rows"]]
+    for row in on_disk["rows"]:
+        for key in ("params", "checkpoint", "n_frames", "format_errors", "l2_per_step", "collision_per_step",
+                    "stp3", "uniad"):
+            assert key in row, (row["name"], key)
+        assert row["n_frames"] == 8
+    rows = {r["name"]: r for r in on_disk["rows"]}
+    assert rows["constant_velocity"]["format_errors"] == 0 and len(rows["constant_velocity"]["l2_per_step"]) == 6
+    assert rows["teacher"]["params"] > 3 * rows["gkd"]["params"] > 0  # the ~5x smaller student
+    assert set(on_disk["stage_seconds"]) >= set(STAGES[:-1])
+    md = (out / "report.md").read_text()
+    for title in ("Teacher", "GKD student", "RL student", "SFT student", "Student before distillation",
+                  "Constant velocity"):
+        assert f"| {title} |" in md
+    for png in ("qualitative.png", "training_curves.png", "checkpoint_sweep.png"):
+        assert (out / png).stat().st_size > 1000, png
+    # every trained model has per-epoch checkpoints that were swept on val
+    for name in ("teacher", "gkd", "rl", "sft_student"):
+        assert (out / name / "epoch_1" / "model.safetensors").is_file()
+        assert len(on_disk["sweeps"][name]) == 2
+
+
+@pytest.mark.slow
+def test_second_invocation_reuses_finished_stages(smoke_run):
+    from distill.pipeline import RECIPES, STAGES, run_pipeline
+
+    out, report, _ = smoke_run
+    logs = []
+    again = run_pipeline(RECIPES["smoke"], out, log=logs.append)
+    reused = [line for line in logs if "reused" in line]
+    assert len(reused) == len(STAGES) - 1, logs
+    assert [r["l2_per_step"] for r in again["rows"]] == [r["l2_per_step"] for r in report["rows"]]
+
+
+def test_stop_after_and_unknown_stage(tmp_path):
+    from distill.pipeline import RECIPES, run_pipeline
+
+    stages = run_pipeline(RECIPES["smoke"], tmp_path, log=lambda s: None, stop_after="data")
+    assert set(stages) == {"data"} and (tmp_path / "data" / "train.json").is_file()
+    with pytest.raises(ValueError, match="stop_after"):
+        run_pipeline(RECIPES["smoke"], tmp_path, stop_after="nope")
+
+
+def test_dry_run_of_the_paper_presets(capsys):
+    sys.path.insert(0, ROOT)
+    import train as train_script
+
+    est = train_script.main(["--method", "gkd", "--config", "paper", "--model", "qwen3-1.7b",
+                             "--teacher", "qwen3-8b", "--dry-run"])
+    printed = capsys.readouterr().out
+    assert 1.70e9 < est["student_params"] < 1.75e9 and 8.1e9 < est["teacher_params"] < 8.3e9
+    assert est["fsdp_units"] == 28 + 1 and est["world_size"] == 8
+    assert (est["micro_batch"], est["grad_accum"]) == (1, 1)  # effective batch 8 on 8 GPUs
+    assert {"rollout_inference_copy_bf16", "rollout_kv_cache", "teacher_bf16"} <= set(est["memory_gib"])
+    assert 10 < est["total_gib"] < 141  # fits an H200
+    assert "FSDP2 units" in printed and json.loads(printed.strip().splitlines()[-1])["method"] == "gkd"
+    # one GPU: the whole student state on it, the paper's 4 x 2 teacher layout
+    est1 = train_script.main(["--method", "sft", "--config", "paper", "--model", "qwen3-8b", "--dry-run",
+                              "--world-size", "1"])
+    assert (est1["micro_batch"], est1["grad_accum"]) == (4, 2)
+    assert 120 < est1["memory_gib"]["student_master_grads_adam"] < 124  # 16 bytes x 8.19e9, unsharded
