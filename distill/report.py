@@ -48,8 +48,9 @@ def findings(rows: dict) -> list[str]:
     if l2.get("teacher") is not None and l2.get("constant_velocity") is not None:
         t, cv = l2["teacher"], l2["constant_velocity"]
         verdict = "beats" if t < cv else "does not beat"
+        rel = f"{100 * abs(cv - t) / cv:.0f}% {'lower' if t < cv else 'higher'}"
         out.append(f"The teacher {verdict} the constant-velocity baseline on ST-P3 average L2: {t:.3f} m vs "
-                   f"{cv:.3f} m ({100 * (cv - t) / cv:+.0f}% relative to the baseline).")
+                   f"{cv:.3f} m ({rel} than the baseline).")
     if l2.get("gkd") is not None and l2.get("rl") is not None:
         g, r = l2["gkd"], l2["rl"]
         better = "GKD" if g < r else "RL" if r < g else "neither"

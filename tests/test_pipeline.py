@@ -89,3 +89,31 @@ def test_dry_run_of_the_paper_presets(capsys):
                               "--world-size", "1"])
     assert (est1["micro_batch"], est1["grad_accum"]) == (4, 2)
     assert 120 < est1["memory_gib"]["student_master_grads_adam"] < 124  # 16 bytes x 8.19e9, unsharded
+
+
+@pytest.mark.slow
+def test_eval_generate_and_score_cli_on_a_trained_checkpoint(smoke_run, tmp_path, capsys):
+    """``eval.py generate`` (through distill.evaluate and rollout) then ``eval.py score`` on its pickle."""
+    import pickle
+
+    sys.path.insert(0, ROOT)
+    import eval as eval_script
+
+    out, _, _ = smoke_run
+    ckpt, data = out / "teacher" / "epoch_2", out / "data"
+    metrics = eval_script.main(["generate", "--checkpoint", str(ckpt), "--data", str(data), "--split", "val",
+                                "--out", str(tmp_path / "g"), "--max-new-tokens", "16", "--batch-size", "3",
+                                "--limit", "5"])
+    assert metrics["n_frames"] == 5 and metrics["split"] == "val"
+    answers = [json.loads(line) for line in (tmp_path / "g" / "answers.jsonl").read_text().splitlines()]
+    assert len(answers) == 5 and all(a["prompt"].endswith("<think>\n\n</think>\n\n") for a in answers)
+    with open(tmp_path / "g" / "pred.pkl", "rb") as f:
+        assert set(pickle.load(f)) <= {a["token"] for a in answers}
+    # the batch size does not change greedy answers (the sampler is batch invariant)
+    eval_script.main(["generate", "--checkpoint", str(ckpt), "--data", str(data), "--split", "val",
+                      "--out", str(tmp_path / "g1"), "--max-new-tokens", "16", "--batch-size", "1", "--limit", "5"])
+    assert (tmp_path / "g1" / "answers.jsonl").read_text() == (tmp_path / "g" / "answers.jsonl").read_text()
+    capsys.readouterr()
+    scored = eval_script.main(["score", "--baseline", "constant_velocity", "--data", str(data),
+                               "--out", str(tmp_path / "cv.json")])
+    assert scored["format_errors"] == 0 and "| constant_velocity |" in capsys.readouterr().out
