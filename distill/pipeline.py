@@ -64,9 +64,9 @@ class Recipe:
     student_model: str = "tiny-student"
     batch_size: int = 8
     micro_batch_size: int = 8
-    teacher_epochs: int = 3
+    teacher_epochs: int = 6
     teacher_lr: float = 3e-3
-    student_init_steps: int = 40
+    student_init_steps: int = 400
     student_init_lr: float = 3e-3
     student_epochs: int = 2
     student_lr: float = 1e-3
@@ -79,7 +79,7 @@ class Recipe:
 
 RECIPES = {
     "mini": Recipe(name="mini", num_train=2000, num_val=128, num_test=256, max_objects=12,
-                   teacher_epochs=3, student_init_steps=40, student_epochs=2, student_train_examples=480),
+                   teacher_epochs=6, student_init_steps=400, student_epochs=2, student_train_examples=1000),
     "smoke": Recipe(name="smoke", num_train=32, num_val=8, num_test=8, max_objects=4, tokenizer_vocab=512,
                     batch_size=4, micro_batch_size=2, teacher_epochs=2, student_init_steps=2, student_epochs=2,
                     student_train_examples=8, max_new_tokens=24, eval_batch_size=8),

@@ -51,6 +51,12 @@ def findings(rows: dict) -> list[str]:
         rel = f"{100 * abs(cv - t) / cv:.0f}% {'lower' if t < cv else 'higher'}"
         out.append(f"The teacher {verdict} the constant-velocity baseline on ST-P3 average L2: {t:.3f} m vs "
                    f"{cv:.3f} m ({rel} than the baseline).")
+        tu = (rows["teacher"].get("uniad", {}).get("l2") or {}).get("avg")
+        cu = (rows["constant_velocity"].get("uniad", {}).get("l2") or {}).get("avg")
+        if tu is not None and cu is not None:
+            t3, c3 = rows["teacher"]["l2_per_step"][5], rows["constant_velocity"]["l2_per_step"][5]
+            out.append(f"On the UniAD average (exact 1/2/3 s) the teacher {'beats' if tu < cu else 'does not beat'} "
+                       f"it: {tu:.3f} m vs {cu:.3f} m; at 3 s {t3:.3f} m vs {c3:.3f} m.")
     if l2.get("gkd") is not None and l2.get("rl") is not None:
         g, r = l2["gkd"], l2["rl"]
         better = "GKD" if g < r else "RL" if r < g else "neither"
@@ -118,7 +124,7 @@ def _figures(out: Path, rows: dict, best: dict, sweeps: dict) -> tuple[list[str]
         if name in ("gkd", "rl"):
             ax_kl.plot(steps, [c["kl_estimate"] for c in curve], label=_TITLES[name], linewidth=1)
     ax_loss.set(xlabel="optimizer step", ylabel="training loss", title="loss per step (each run's own objective)")
-    ax_loss.set_yscale("log")
+    ax_loss.set_yscale("symlog", linthresh=1e-2)  # the RL objective is negative
     ax_kl.set(xlabel="optimizer step", ylabel="mean log pS(y) - log pT(y)", title="KL estimate on trained tokens")
     for ax in (ax_loss, ax_kl):
         ax.grid(True, linewidth=0.3)
