@@ -70,9 +70,9 @@ def main(argv=None):
              f"{torch.get_num_threads()} threads)"
     print(f"\nD4: tiny GKD step (batch {cfg.train.batch_size} = {cfg.train.micro_batch_size} x "
           f"{cfg.train.batch_size // cfg.train.micro_batch_size}, lambda {args.lmbda}, {args.max_new_tokens} new "
-          f"tokens, {'batched' if args.batched_rollout else 'per-row seeded'} rollouts), mean of {len(history)} steps "
+          f"tokens, {'one-seed' if args.batched_rollout else 'per-row seeded'} rollouts), mean of {len(history)} steps "
           f"on {device}")
-    print(f"| phase | s/step | share |\n|---|---|---|")
+    print("| phase | s/step | share |\n|---|---|---|")
     for name, k in phases:
         print(f"| {name} | {means[k]:.3f} | {means[k] / step:.1%} |")
     print(f"| step | {step:.3f} | 100% |")

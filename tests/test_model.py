@@ -4,7 +4,6 @@ import os
 
 import pytest
 import torch
-from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
 from distill.model import CausalLM, Qwen3Config
