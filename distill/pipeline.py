@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import os
 import time
@@ -253,9 +254,9 @@ def _run(recipe: Recipe, out: Path, log, stop_after: str | None) -> dict:
     best = {"teacher": teacher_best, "student_init": student_init}
     for name, method, teacher in (("gkd", "gkd", teacher_best), ("rl", "rl", teacher_best),
                                   ("sft_student", "sft", None)):
-        stage(name, lambda: train_stage(method, name, student_init, teacher, recipe.student_epochs, recipe.student_lr,
-                                        max_examples=recipe.student_train_examples))
-        best[name] = stage(f"{name}_sweep", lambda: _sweep(recipe, out, data, name, out / name, log))["best"]
+        stage(name, functools.partial(train_stage, method, name, student_init, teacher, recipe.student_epochs,
+                                      recipe.student_lr, max_examples=recipe.student_train_examples))
+        best[name] = stage(f"{name}_sweep", functools.partial(_sweep, recipe, out, data, name, out / name, log))["best"]
 
     def test_stage():
         from distill.evaluate import evaluate_checkpoint, gt_dir_for

@@ -83,7 +83,7 @@ def _load_curve(run_dir: Path) -> list[dict]:
         return [json.loads(line) for line in f if line.strip()]
 
 
-def _figures(out: Path, rows: dict, best: dict, sweeps: dict) -> tuple[list[str], str | None]:
+def _figures(out: Path, sweeps: dict) -> tuple[list[str], str | None]:
     try:
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
@@ -161,7 +161,7 @@ def write_report(out: Path, recipe, stages: dict, rows: dict, best: dict) -> dic
 
     out = Path(out)
     sweeps = {k[: -len("_sweep")]: v for k, v in stages.items() if k.endswith("_sweep")}
-    figures, note = _figures(out, rows, best, sweeps)
+    figures, note = _figures(out, sweeps)
     facts = findings(rows)
     report = {
         "recipe": dataclasses.asdict(recipe),
