@@ -76,10 +76,12 @@ class DataConfig:
     shuffle: bool = True
     group_by_length: bool = False  # batches of similar prompt + answer length (distill/batcher.py rule 7)
     tokenizer_vocab_size: int = 1024  # BPE trained for preset models only
+    tokenizer_numbers: str = "digits"  # that BPE's number pieces: digits (Qwen's) | decimal (distill/tokenizer.py)
 
     def __post_init__(self) -> None:
         for name in ("max_prompt_tokens", "max_answer_tokens", "max_examples", "tokenizer_vocab_size"):
             _check_positive("data", name, getattr(self, name))
+        _check_choice("data", "tokenizer_numbers", self.tokenizer_numbers, ("digits", "decimal"))
 
 
 @dataclass(frozen=True)

@@ -10,9 +10,12 @@ digit) and last one JSON line. A digit the model has not learnt at all costs abo
 nats (uniform over ten digits); that is how the miniature's teacher was found to copy the integer
 part of y but not its tenths (issue 6's note).
 
-Attribution is by characters: a token counts as a digit when it decodes to exactly one digit
-character of a coordinate in the ``Trajectory:`` list (tokenizers that split digits, as Qwen3's
-and ``distill.tokenizer`` do); anything else is ``other``.
+Attribution is by characters: a token counts when the digits it decodes to all belong to one
+coordinate of the ``Trajectory:`` list and it spells nothing else but that number's decimal point.
+Its kind is ``int`` (integer digits only, one or several), ``tenths``, ``hundredths`` (tokenizers
+that split digits, as Qwen3's and ``distill.tokenizer``'s default do), or ``fraction`` (a token such as
+``.07`` that spells both decimals: ``distill.tokenizer``'s ``numbers="decimal"``); anything else is
+``other``. Columns print for the kinds that occur.
 """
 from __future__ import annotations
 
@@ -26,7 +29,7 @@ import torch
 __all__ = ["digit_losses", "main"]
 
 _NUM = re.compile(r"-?(\d+)\.(\d+)")
-KINDS = ("int", "tenths", "hundredths")
+KINDS = ("int", "tenths", "hundredths", "fraction")
 
 
 def _char_classes(answer: str) -> dict[int, tuple[int, int, int]]:
@@ -47,12 +50,27 @@ def _char_classes(answer: str) -> dict[int, tuple[int, int, int]]:
     return out
 
 
+def _token_class(classes: dict, pos: int, piece: str) -> tuple[int, int, int] | None:
+    """(waypoint, coordinate, kind) of the token spelling ``piece`` at character ``pos``, or None."""
+    digits = [classes.get(pos + i) for i, ch in enumerate(piece) if ch.isdigit()]
+    rest = {ch for ch in piece if not ch.isdigit()}
+    if not digits or None in digits or len({d[:2] for d in digits}) != 1 or not rest <= {"."}:
+        return None
+    kinds = {d[2] for d in digits}
+    if 0 in kinds and (len(kinds) > 1 or rest):  # integer digits, with nothing else
+        return None
+    if rest and (piece[0] != "." or piece.count(".") > 1):  # decimals, after their point (if spelt)
+        return None
+    kind = 3 if kinds == {1, 2} else kinds.pop()
+    return digits[0][0], digits[0][1], kind
+
+
 @torch.no_grad()
 def digit_losses(model, tokenizer, examples, *, batch_size: int = 8) -> dict:
     """Sums and counts of answer-token NLL per (waypoint, coordinate, digit kind) and ``other``."""
     from distill.data import collate
 
-    total, count = np.zeros((6, 2, 3)), np.zeros((6, 2, 3))
+    total, count = np.zeros((6, 2, len(KINDS))), np.zeros((6, 2, len(KINDS)))
     other = [0.0, 0]
     pad = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else 0
     for i in range(0, len(examples), batch_size):
@@ -66,7 +84,7 @@ def digit_losses(model, tokenizer, examples, *, batch_size: int = 8) -> dict:
             pos, first = 0, len(e.prompt_ids) - 1  # nll index predicting the first answer token
             for j, piece in enumerate(pieces):
                 value = float(nll[b, first + j])
-                cls = classes.get(pos) if len(piece) == 1 and piece.isdigit() else None
+                cls = _token_class(classes, pos, piece)
                 if cls is None:
                     other[0] += value
                     other[1] += 1
@@ -101,17 +119,20 @@ def main(argv=None) -> dict:
                              max_answer_tokens=1 << 20, max_examples=args.limit)
     r = digit_losses(model, tok, examples)
     mean = _mean(r["total"], r["count"])
+    kinds = [k for k in range(len(KINDS)) if r["count"][:, :, k].sum() > 0]
+    uniform = f"uniform over 10 digits: {np.log(10):.2f}" + (f", over 100 fractions: {np.log(100):.2f}"
+                                                             if 3 in kinds else "")
     print(f"teacher-forced nats per answer digit, {args.checkpoint}, {len(examples)} {args.split} examples "
-          f"(uniform over 10 digits: {np.log(10):.2f})")
-    print("| waypoint | " + " | ".join(f"{c} {k}" for c in "xy" for k in KINDS) + " |")
-    print("|---|" + "---|" * 6)
+          f"({uniform})")
+    print("| waypoint | " + " | ".join(f"{c} {KINDS[k]}" for c in "xy" for k in kinds) + " |")
+    print("|---|" + "---|" * (2 * len(kinds)))
     for wp in range(6):
-        print(f"| {wp + 1} | " + " | ".join(f"{mean[wp, c, k]:.2f}" for c in range(2) for k in range(3)) + " |")
+        print(f"| {wp + 1} | " + " | ".join(f"{mean[wp, c, k]:.2f}" for c in range(2) for k in kinds) + " |")
     other = r["other"][0] / max(r["other"][1], 1)
     print(f"other answer tokens: {other:.3f} nats ({r['other'][1]} tokens)")
     result = {"checkpoint": args.checkpoint, "split": args.split, "n_examples": len(examples),
               "nats": {f"{c}_{k}": [None if np.isnan(v) else round(float(v), 4) for v in mean[:, ci, ki]]
-                       for ci, c in enumerate("xy") for ki, k in enumerate(KINDS)},
+                       for ci, c in enumerate("xy") for ki, k in enumerate(KINDS) if ki in kinds},
               "other": round(other, 4)}
     print(json.dumps({"digits": result}))
     return result

@@ -5,7 +5,10 @@ order, each stage once (a second invocation reuses every finished stage; a kille
 resumes from its latest checkpoint):
 
   1. ``data``: synthetic GPT-Driver scenes (``planning_eval.synthetic``): train / val / test.
-  2. ``tokenizer``: a Qwen-style byte-level BPE trained on the training split (``distill.tokenizer``).
+  2. ``tokenizer``: a Qwen-style byte-level BPE trained on the training split (``distill.tokenizer``),
+     numbers cut into their integer digits and a two-decimal fraction token (``.07``;
+     ``tokenizer_numbers``): models trained from scratch on a CPU learn a waypoint's fraction as one
+     token, where Qwen's one-token-per-digit split left the tenths unlearnt (issue 6's note).
   3. ``init``: a teacher and a ~5x smaller student in the Qwen3 architecture (model presets),
      randomly initialised, saved as HF model directories carrying the tokenizer.
   4. ``teacher``: teacher SFT (cross-entropy on the answers), a checkpoint per epoch, in batches of
@@ -62,6 +65,9 @@ class Recipe:
     data_seed: int = 0
     max_objects: int = 32
     tokenizer_vocab: int = 1024
+    # how the BPE cuts numbers (distill.tokenizer): "decimal" gives each two-decimal fraction one token. With
+    # Qwen's one-digit pieces the tiny teacher never learnt the tenths of a waypoint (issue 6's note)
+    tokenizer_numbers: str = "decimal"
     teacher_model: str = "tiny-teacher"
     student_model: str = "tiny-student"
     batch_size: int = 8
@@ -225,9 +231,9 @@ def _run(recipe: Recipe, out: Path, log, stop_after: str | None) -> dict:
 
     def make_tokenizer():
         texts = [m["content"] for r in load_messages(data / "train.json") for m in r["messages"]]
-        tok = train_tokenizer(texts, recipe.tokenizer_vocab)
+        tok = train_tokenizer(texts, recipe.tokenizer_vocab, numbers=recipe.tokenizer_numbers)
         save_tokenizer(tok, out / "tokenizer")
-        return {"size": len(tok)}
+        return {"size": len(tok), "numbers": recipe.tokenizer_numbers}
     stage("tokenizer", make_tokenizer)
 
     def make_init():

@@ -64,7 +64,7 @@ def resolve_tokenizer(cfg: RunConfig, student_source: str):
         return load_tokenizer(student_source)
     texts = [m["content"] for rec in read_messages(os.path.join(cfg.data.path, cfg.data.train_file))
              for m in rec["messages"]]
-    return train_tokenizer(texts, cfg.data.tokenizer_vocab_size)
+    return train_tokenizer(texts, cfg.data.tokenizer_vocab_size, numbers=cfg.data.tokenizer_numbers)
 
 
 def build_student(cfg: RunConfig, student_source: str, tokenizer, teacher_vocab: int | None) -> CausalLM:

@@ -27,6 +27,10 @@ SPECIAL_TOKENS = ("<|endoftext|>", "<|im_start|>", "<|im_end|>", "<think>", "</t
 # Qwen2/Qwen3 pre-tokenization (one digit per piece).
 _QWEN_SPLIT = (r"(?i:'s|'t|'re|'ve|'m|'ll|'d)|[^\r\n\p{L}\p{N}]?\p{L}+|\p{N}| ?[^\s\p{L}\p{N}]+[\r\n]*"
                r"|\s*[\r\n]+|\s+(?!\S)|\s+")
+# The same with numbers in two pieces: the integer digits, and the decimal point with up to two digits.
+_DECIMAL_SPLIT = (r"(?i:'s|'t|'re|'ve|'m|'ll|'d)|[^\r\n\p{L}\p{N}]?\p{L}+|\.\p{N}{1,2}|\p{N}+"
+                  r"| ?[^\s\p{L}\p{N}]+[\r\n]*|\s*[\r\n]+|\s+(?!\S)|\s+")
+NUMBER_SPLITS = {"digits": _QWEN_SPLIT, "decimal": _DECIMAL_SPLIT}
 
 # The parts of Qwen3's template that matter for system/user/assistant chats with thinking
 # disabled by default (``enable_thinking`` is honoured; absent means disabled here).
@@ -51,19 +55,25 @@ QWEN3_NOTHINK_TEMPLATE = (
 )
 
 
-def train_tokenizer(texts: Iterable[str], vocab_size: int = 1024):
+def train_tokenizer(texts: Iterable[str], vocab_size: int = 1024, numbers: str = "digits"):
     """Train the BPE on ``texts``; returns a ``transformers.PreTrainedTokenizerFast`` with the
-    Qwen3 no-think chat template, EOS ``<|im_end|>`` and pad ``<|endoftext|>``."""
+    Qwen3 no-think chat template, EOS ``<|im_end|>`` and pad ``<|endoftext|>``.
+
+    ``numbers``: ``"digits"`` (Qwen's rule, every digit its own piece) or ``"decimal"`` (a number's
+    integer digits are one piece and its decimal point with the next two digits another, so BPE can give
+    ``.07`` a token of its own)."""
     from tokenizers import Regex, Tokenizer, decoders, models, normalizers, pre_tokenizers, trainers
     from transformers import PreTrainedTokenizerFast
 
+    if numbers not in NUMBER_SPLITS:
+        raise ValueError(f"numbers must be one of {sorted(NUMBER_SPLITS)}, got {numbers!r}")
     min_size = 256 + len(SPECIAL_TOKENS)
     if vocab_size < min_size:
         raise ValueError(f"vocab_size must be >= {min_size} (bytes + special tokens), got {vocab_size}")
     tok = Tokenizer(models.BPE())
     tok.normalizer = normalizers.NFC()  # as Qwen's tokenizer.json
     tok.pre_tokenizer = pre_tokenizers.Sequence([
-        pre_tokenizers.Split(Regex(_QWEN_SPLIT), behavior="isolated"),
+        pre_tokenizers.Split(Regex(NUMBER_SPLITS[numbers]), behavior="isolated"),
         pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=False),
     ])
     tok.decoder = decoders.ByteLevel()

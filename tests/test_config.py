@@ -11,17 +11,19 @@ from distill.presets import build_preset, model_preset, paper_gkd, paper_rl, pap
 def test_overrides_are_typed():
     cfg = apply_overrides(tiny("gkd"), ["--train.lr=5e-5", "--gkd.seq_kd=true", "--train.max_steps=7",
                                         "--train.betas=0.8,0.95", "--rl.logprob_temperature=1.5",
-                                        "--data.max_examples=none", "--seed=3", "--gkd.mixing=fraction"])
+                                        "--data.max_examples=none", "--seed=3", "--gkd.mixing=fraction",
+                                        "--data.tokenizer_numbers=decimal"])
     assert cfg.train.lr == 5e-5 and cfg.gkd.seq_kd is True and cfg.train.max_steps == 7
     assert cfg.train.betas == (0.8, 0.95) and cfg.rl.logprob_temperature == 1.5
     assert cfg.data.max_examples is None and cfg.seed == 3 and cfg.gkd.mixing == "fraction"
+    assert cfg.data.tokenizer_numbers == "decimal"
 
 
 @pytest.mark.parametrize("bad, match", [
     (["--train.lrr=1"], "train.lrr"), (["--nope.lr=1"], "nope"), (["--train.lr=abc"], "train.lr"),
     (["--gkd.seq_kd=maybe"], "gkd.seq_kd"), (["--train.max_steps=1.5"], "train.max_steps"),
     (["--gkd.mixing=half"], "gkd.mixing"), (["--gkd.beta=2"], "gkd.beta"), (["train.lr=1"], "--section"),
-    (["--method=dpo"], "method"), (["--model=x"], "model"),
+    (["--method=dpo"], "method"), (["--model=x"], "model"), (["--data.tokenizer_numbers=words"], "tokenizer_numbers"),
 ])
 def test_bad_overrides_name_the_field(bad, match):
     with pytest.raises(ValueError, match=match):

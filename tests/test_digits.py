@@ -41,3 +41,33 @@ def test_digit_losses_split_the_answer_loss_exactly():
     assert r["count"].sum() + r["other"][1] == n
     out = main(["--checkpoint", ckpt, "--data", data, "--limit", "2"])
     assert out["n_examples"] == 2 and len(out["nats"]["y_tenths"]) == 6
+
+
+def test_decimal_tokens_count_as_one_fraction_each():
+    """With ``numbers="decimal"`` a token such as ``.74`` is one ``fraction`` of one coordinate, an
+    integer token such as ``12`` one ``int``; the split still adds up to the answer's NLL."""
+    from distill.data import load_examples
+    from distill.digits import KINDS, _token_class, digit_losses
+    from distill.model import CausalLM
+    from distill.presets import model_preset
+    from distill.tokenizer import train_tokenizer
+    from planning_eval import load_messages
+
+    data = fixture_data()
+    texts = [m["content"] for r in load_messages(os.path.join(data, "train.json")) for m in r["messages"]]
+    tok = train_tokenizer(texts + [" ".join(f"{i % 7}.{i:02d}" for i in range(100))] * 20, 700, numbers="decimal")
+    model = CausalLM(model_preset("tiny-student", -(-len(tok) // 64) * 64), seed=0).eval()
+    examples = load_examples(os.path.join(data, "val.json"), tok, max_prompt_tokens=4096, max_answer_tokens=4096)[:3]
+    r = digit_losses(model, tok, examples, batch_size=2)
+    frac, whole = KINDS.index("fraction"), KINDS.index("int")
+    pieces = [[tok.decode([t]) for t in e.answer_ids] for e in examples]
+    n_frac = sum(p.startswith(".") and len(p) == 3 for ps in pieces for p in ps)  # only the trajectory has numbers
+    assert r["count"][:, :, frac].sum() == n_frac == 12 * len(examples)  # every coordinate ends in one such token
+    assert r["count"][:, :, whole].sum() >= 12 * len(examples)  # every coordinate has integer digits
+    ref = sum(float(reference_nll(model, e)[len(e.prompt_ids) - 1:].sum()) for e in examples)
+    assert math.isclose(r["total"].sum() + r["other"][0], ref, rel_tol=1e-6)
+    classes = {0: (0, 1, 0), 1: (0, 1, 0), 3: (0, 1, 1), 4: (0, 1, 2)}  # "12.74" as waypoint 1's y
+    assert _token_class(classes, 0, "12") == (0, 1, 0)
+    assert _token_class(classes, 2, ".74") == (0, 1, 3)
+    assert _token_class(classes, 2, ".7") == (0, 1, 1)
+    assert _token_class(classes, 1, "2.") is None and _token_class(classes, 2, ".") is None

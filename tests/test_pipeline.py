@@ -20,7 +20,7 @@ def smoke_run(tmp_path_factory):
 
 @pytest.mark.slow
 def test_smoke_recipe_runs_every_stage_and_reports_every_row(smoke_run):
-    from distill.pipeline import ROW_NAMES, STAGES
+    from distill.pipeline import RECIPES, ROW_NAMES, STAGES
 
     out, report, logs = smoke_run
     for stage in STAGES[:-1]:  # the report itself is not a stage marker
@@ -38,7 +38,10 @@ def test_smoke_recipe_runs_every_stage_and_reports_every_row(smoke_run):
     assert rows["constant_velocity"]["format_errors"] == 0 and len(rows["constant_velocity"]["l2_per_step"]) == 6
     assert rows["teacher"]["params"] > 3 * rows["gkd"]["params"] > 0  # the ~5x smaller student
     assert set(on_disk["stage_seconds"]) >= set(STAGES[:-1])
+    tok_stage = json.loads((out / "stages" / "tokenizer.json").read_text())
+    assert tok_stage["numbers"] == RECIPES["mini"].tokenizer_numbers  # smoke cuts numbers as the miniature does
     md = (out / "report.md").read_text()
+    assert "numbers cut as `decimal`" in md
     for title in ("Teacher", "GKD student", "RL student", "SFT student", "Student before distillation",
                   "Constant velocity"):
         assert f"| {title} |" in md

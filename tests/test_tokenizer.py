@@ -29,6 +29,20 @@ def test_autotokenizer_loads_it(saved):
     assert pieces == ["1", "2", ".", "7", "4"]  # one token per digit
 
 
+def test_decimal_numbers_give_a_fraction_its_own_token():
+    tok = train_tokenizer(TEXTS + ["[(0.74,-12.58), (3.01,21.74)]"] * 20, 400, numbers="decimal")
+    text = "Trajectory:\n[(0.01,-12.74), (3.58,1.58)] at 5 m"
+    ids = tok(text, add_special_tokens=False)["input_ids"]
+    assert tok.decode(ids) == text
+    pieces = [tok.decode([i]) for i in ids]
+    assert ".74" in pieces and ".58" in pieces  # frequent fractions are merged into one token
+    assert all(not (p[0].isdigit() and "." in p) for p in pieces)  # never across the decimal point
+    assert all(not any(c.isdigit() for c in p) or p.lstrip(".").isdigit() for p in pieces)  # digits stay apart
+    assert "".join(tok.decode([i]) for i in tok("12.74", add_special_tokens=False)["input_ids"][-1:]) == ".74"
+    with pytest.raises(ValueError, match="numbers must be one of"):
+        train_tokenizer(TEXTS, 400, numbers="words")
+
+
 def test_special_tokens_and_ids(saved):
     tok = load_tokenizer(saved)
     for t in ("<|im_start|>", "<|im_end|>", "<|endoftext|>", "<think>", "</think>"):
@@ -64,3 +78,19 @@ def test_errors(tmp_path, saved):
     with pytest.raises(ValueError, match="tokenizers differ"):
         check_same_tokenizer(load_tokenizer(saved), other)
     check_same_tokenizer(load_tokenizer(saved), load_tokenizer(saved))
+
+
+def test_a_preset_run_trains_the_configured_number_split():
+    import dataclasses
+
+    from distill.presets import tiny
+    from distill.run_setup import resolve_tokenizer
+    from distill_helpers import fixture_data
+
+    cfg = tiny("sft")
+    for numbers, piece in (("digits", "7"), ("decimal", ".74")):
+        run = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, path=fixture_data(), tokenizer_numbers=numbers,
+                                                                tokenizer_vocab_size=700))
+        tok = resolve_tokenizer(run, "tiny-teacher")
+        pieces = [tok.decode([i]) for i in tok("(0.74,1.74) (2.74,3.74)", add_special_tokens=False)["input_ids"]]
+        assert piece in pieces and (numbers == "decimal") == (".74" in pieces), (numbers, pieces)

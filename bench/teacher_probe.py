@@ -1,0 +1,117 @@
+"""How well a miniature teacher plans: one teacher SFT run like the mini recipe's, scored on val.
+
+    OMP_NUM_THREADS=2 python bench/teacher_probe.py --out DIR [--data DIR] [--numbers digits|decimal]
+        [--epochs 6] [--lr 3e-3] [--model '{"num_hidden_layers": 6}'] [--eval-epochs 3,6] [--seed 1]
+
+The miniature's open question (issue 6) is whether its teacher beats the constant-velocity baseline.
+This runs the mini recipe's teacher stage by itself, with what is being varied as options: the
+synthetic data of the mini recipe (written to ``DIR/data`` unless ``--data`` names an existing one),
+a BPE trained on it with the chosen number split (``distill.tokenizer``), the ``tiny-teacher``
+preset with ``--model`` overrides, SFT with the mini recipe's training config
+(``distill.pipeline._train_config``: batch 8, length-grouped), then greedy evaluation of the chosen
+epochs' checkpoints on val (``distill.evaluate``) next to constant velocity on the same frames.
+Prints a table and last one JSON line. Not a test: a learning experiment that takes minutes.
+"""
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import _common  # noqa: F401  (puts the repository root on sys.path)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", required=True)
+    p.add_argument("--data", default=None, help="existing data directory (default: write the mini recipe's)")
+    p.add_argument("--numbers", default="digits", choices=("digits", "decimal"))
+    p.add_argument("--vocab", type=int, default=None, help="BPE size (default: the mini recipe's)")
+    p.add_argument("--epochs", type=int, default=None, help="default: the mini recipe's teacher_epochs")
+    p.add_argument("--lr", type=float, default=None)
+    p.add_argument("--num-train", type=int, default=None)
+    p.add_argument("--batch-size", type=int, default=None, help="sequences per step (default: the mini recipe's)")
+    p.add_argument("--model", default="{}", help="JSON overrides of the tiny-teacher shape")
+    p.add_argument("--eval-epochs", default=None, help="comma-separated epochs to score (default: all)")
+    p.add_argument("--seed", type=int, default=1, help="model initialisation seed")
+    p.add_argument("--threads", type=int, default=2)
+
+    args = p.parse_args(argv)
+
+    import torch
+
+    from distill.model import CausalLM
+    from distill.pipeline import RECIPES, _checkpoints, _train_config
+    from distill.presets import model_preset
+    from distill.tokenizer import save_tokenizer, train_tokenizer
+    from distill.trainer import train
+    from distill.evaluate import evaluate_checkpoint, gt_dir_for
+    from planning_eval import baselines, load_ground_truth, load_info, load_messages, synthetic
+    from planning_eval.metrics import score
+
+    torch.set_num_threads(args.threads)
+    recipe = RECIPES["mini"]
+    if args.num_train:
+        recipe = dataclasses.replace(recipe, num_train=args.num_train)
+    if args.batch_size:
+        recipe = dataclasses.replace(recipe, batch_size=args.batch_size, micro_batch_size=args.batch_size)
+    out = os.path.abspath(args.out)
+    data = args.data or os.path.join(out, "data")
+    if args.data is None and not os.path.isfile(os.path.join(data, "val.json")):
+        synthetic.write_dataset(data, recipe.num_train, recipe.num_val, recipe.data_seed, num_test=recipe.num_test,
+                                max_objects=recipe.max_objects)
+    texts = [m["content"] for r in load_messages(os.path.join(data, "train.json")) for m in r["messages"]]
+    tok = train_tokenizer(texts, args.vocab or recipe.tokenizer_vocab, numbers=args.numbers)
+    shape = model_preset(recipe.teacher_model, -(-len(tok) // 64) * 64)
+    shape = dataclasses.replace(shape, **json.loads(args.model))
+    model = CausalLM(shape, seed=args.seed)
+    init = os.path.join(out, "init")
+    model.save_pretrained(init)
+    save_tokenizer(tok, init)
+    epochs = args.epochs or recipe.teacher_epochs
+    cfg = _train_config(recipe, "sft", data=data, out=os.path.join(out, "teacher"), student=init, teacher=None,
+                        epochs=epochs, lr=args.lr or recipe.teacher_lr, max_steps=None, max_examples=None,
+                        group_by_length=recipe.teacher_group_by_length)
+    t0 = time.perf_counter()
+    if (Path(cfg.out) / f"epoch_{epochs}").is_dir():  # trained before: score it again
+        with open(Path(cfg.out) / "metrics.jsonl") as f:
+            history = [json.loads(line) for line in f]
+    else:
+        history = train(cfg)
+    t_train = time.perf_counter() - t0
+
+    wanted = None if args.eval_epochs is None else {int(e) for e in args.eval_epochs.split(",")}
+    rows = []
+    for ckpt in _checkpoints(Path(cfg.out)):
+        kind, n = ckpt.name.split("_", 1)
+        if kind != "epoch" or (wanted is not None and int(n) not in wanted):
+            continue
+        m = evaluate_checkpoint(ckpt, data, "val", os.path.join(out, "eval", ckpt.name),
+                                max_new_tokens=recipe.max_new_tokens, batch_size=recipe.eval_batch_size)
+        rows.append({"name": ckpt.name, "stp3": m["stp3"]["l2"]["avg"], "uniad": m["uniad"]["l2"]["avg"],
+                     "l2_per_step": m["l2_per_step"], "format_error_rate": m["format_error_rate"]})
+    tokens = [r["token"] for r in load_messages(os.path.join(data, "val.json"))]
+    cv = score(baselines.predict("constant_velocity", load_info(os.path.join(data, "cached_nuscenes_info.pkl")),
+                                 tokens), load_ground_truth(gt_dir_for(data, "val"), tokens=tokens), tokens=tokens)
+    rows.append({"name": "constant_velocity", "stp3": cv["stp3"]["l2"]["avg"], "uniad": cv["uniad"]["l2"]["avg"],
+                 "l2_per_step": cv["l2_per_step"], "format_error_rate": 0.0})
+
+    device = f"cpu ({platform.processor() or platform.machine()}, {torch.get_num_threads()} threads)"
+    print(f"\nteacher probe: {model.num_parameters():,} parameters, numbers={args.numbers}, {len(tok)} tokens, "
+          f"{len(history)} steps in {t_train:.0f} s on {device}; val ({len(tokens)} frames)")
+    print("| checkpoint | ST-P3 avg L2 | UniAD avg L2 | L2 0.5 ... 3 s | format errors |\n|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['name']} | {r['stp3']:.3f} | {r['uniad']:.3f} | "
+              f"{' '.join(f'{x:.2f}' for x in r['l2_per_step'])} | {100 * r['format_error_rate']:.1f}% |")
+    print(json.dumps({"bench": "teacher_probe", "device": device, "numbers": args.numbers, "batch_size": recipe.batch_size,
+                      "lr": cfg.train.lr,
+                      "model": json.loads(args.model),
+                      "params": model.num_parameters(), "steps": len(history), "t_train": round(t_train, 1),
+                      "rows": [{k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()
+                                if k != "l2_per_step"} for r in rows]}))
+
+
+if __name__ == "__main__":
+    main()
