@@ -2,7 +2,10 @@
 
 ``train_tokenizer(texts, vocab_size)`` trains, with the ``tokenizers`` library:
   1. NFC normalisation and Qwen2/3's pre-tokenizer regex (letters, single digits ``\\p{N}``, punctuation runs, newlines),
-     so every digit is its own token, then byte-level mapping (no unknown characters);
+     so every digit is its own token (``numbers="digits"``), or the same regex with a number cut into its
+     integer digits and its point with two decimals (``numbers="decimal"``: ``12`` ``.48``, each of which BPE
+     can merge into one token; the miniature's choice, see distill/pipeline.py), then byte-level mapping (no
+     unknown characters);
   2. BPE merges on the training texts up to ``vocab_size`` (the 256 bytes always included);
   3. the special tokens ``<|endoftext|>`` (pad), ``<|im_start|>``, ``<|im_end|>`` (EOS), ``<think>``,
      ``</think>``, and a Qwen3 chat template that renders thinking disabled: the generation prompt
