@@ -1,9 +1,10 @@
 """How well a miniature teacher plans: one teacher SFT run like the mini recipe's, scored on val.
 
     OMP_NUM_THREADS=2 python bench/teacher_probe.py --out DIR [--data DIR] [--numbers digits|decimal]
-        [--epochs 6] [--lr 3e-3] [--model '{"num_hidden_layers": 6}'] [--eval-epochs 3,6] [--seed 1]
+        [--epochs 6] [--lr 3e-3] [--model '{"num_hidden_layers": 6}'] [--train '{"weight_decay": 0.1}']
+        [--batch-size 8] [--num-train 2000] [--eval-epochs 3,6] [--seed 1]
 
-The miniature's open question (issue 6) is whether its teacher beats the constant-velocity baseline.
+The miniature is a real experiment only if its teacher beats the constant-velocity baseline (issue 6).
 This runs the mini recipe's teacher stage by itself, with what is being varied as options: the
 synthetic data of the mini recipe (written to ``DIR/data`` unless ``--data`` names an existing one),
 a BPE trained on it with the chosen number split (``distill.tokenizer``), the ``tiny-teacher``
@@ -34,6 +35,7 @@ def main(argv=None):
     p.add_argument("--num-train", type=int, default=None)
     p.add_argument("--batch-size", type=int, default=None, help="sequences per step (default: the mini recipe's)")
     p.add_argument("--model", default="{}", help="JSON overrides of the tiny-teacher shape")
+    p.add_argument("--train", default="{}", help='JSON overrides of the train config, e.g. {"weight_decay": 0.1}')
     p.add_argument("--eval-epochs", default=None, help="comma-separated epochs to score (default: all)")
     p.add_argument("--seed", type=int, default=1, help="model initialisation seed")
     p.add_argument("--threads", type=int, default=2)
@@ -74,6 +76,7 @@ def main(argv=None):
     cfg = _train_config(recipe, "sft", data=data, out=os.path.join(out, "teacher"), student=init, teacher=None,
                         epochs=epochs, lr=args.lr or recipe.teacher_lr, max_steps=None, max_examples=None,
                         group_by_length=recipe.teacher_group_by_length)
+    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, **json.loads(args.train)))
     t0 = time.perf_counter()
     if (Path(cfg.out) / f"epoch_{epochs}").is_dir():  # trained before: score it again
         with open(Path(cfg.out) / "metrics.jsonl") as f:
@@ -107,7 +110,7 @@ def main(argv=None):
               f"{' '.join(f'{x:.2f}' for x in r['l2_per_step'])} | {100 * r['format_error_rate']:.1f}% |")
     print(json.dumps({"bench": "teacher_probe", "device": device, "numbers": args.numbers, "batch_size": recipe.batch_size,
                       "lr": cfg.train.lr,
-                      "model": json.loads(args.model),
+                      "model": json.loads(args.model), "train": json.loads(args.train),
                       "params": model.num_parameters(), "steps": len(history), "t_train": round(t_train, 1),
                       "rows": [{k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()
                                 if k != "l2_per_step"} for r in rows]}))
