@@ -30,14 +30,20 @@ def synthetic_data_and_tokenizer(data: str, num_train: int, num_val: int, *, see
                                  splits=("train",), **options):
     """``planning_eval.synthetic`` scenes written to ``data`` and a BPE trained on the messages of
     ``splits``; ``options`` go to ``write_dataset`` (e.g. ``max_objects``). Returns the tokenizer."""
-    from distill.tokenizer import train_tokenizer
-    from planning_eval import load_messages
     from planning_eval.synthetic import write_dataset
 
     write_dataset(data, num_train, num_val, seed, **options)
+    return tokenizer_for(data, vocab_size, splits=splits)
+
+
+def tokenizer_for(data: str, vocab_size: int, *, splits=("train",), numbers: str = "digits"):
+    """A BPE (``distill.tokenizer.train_tokenizer``) trained on the messages of ``data``'s ``splits``."""
+    from distill.tokenizer import train_tokenizer
+    from planning_eval import load_messages
+
     texts = [m["content"] for name in splits for r in load_messages(os.path.join(data, f"{name}.json"))
              for m in r["messages"]]
-    return train_tokenizer(texts, vocab_size)
+    return train_tokenizer(texts, vocab_size, numbers=numbers)
 
 
 def save_tiny_teacher(path: str, tokenizer, run_config, seed: int = 1) -> str:
@@ -46,8 +52,9 @@ def save_tiny_teacher(path: str, tokenizer, run_config, seed: int = 1) -> str:
     from distill.checkpoint import save_checkpoint
     from distill.model import CausalLM
     from distill.presets import model_preset
+    from distill.tokenizer import model_vocab_size
 
-    model = CausalLM(model_preset("tiny-teacher", -(-len(tokenizer) // 64) * 64), seed=seed)
+    model = CausalLM(model_preset("tiny-teacher", model_vocab_size(tokenizer)), seed=seed)
     save_checkpoint(path, model_state=model.state_dict(), model_config=model.config, tokenizer=tokenizer,
                     run_config=run_config)
     return path

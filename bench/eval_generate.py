@@ -38,7 +38,7 @@ import planning_eval  # noqa: E402
 from distill.data import render  # noqa: E402
 from distill.evaluate import generate_answers  # noqa: E402
 from distill.model import CausalLM, Qwen3Config  # noqa: E402
-from distill.tokenizer import eos_token_ids, load_tokenizer, pad_token_id, save_tokenizer  # noqa: E402
+from distill.tokenizer import eos_token_ids, load_tokenizer, model_vocab_size, pad_token_id, save_tokenizer  # noqa: E402
 
 TINY = dict(hidden_size=256, intermediate_size=768, num_hidden_layers=4, num_attention_heads=4,
             num_key_value_heads=2, head_dim=64, tie_word_embeddings=True)
@@ -49,8 +49,7 @@ def build_checkpoint(root, num_train, num_val, tokenizer_vocab, seed, init_std):
     data, ckpt = os.path.join(root, "data"), os.path.join(root, "ckpt")
     tok = synthetic_data_and_tokenizer(data, num_train, num_val, seed=seed, vocab_size=tokenizer_vocab,
                                        splits=("train", "val"))
-    vocab = -(-len(tok) // 64) * 64
-    cfg = Qwen3Config(vocab_size=vocab, rope_theta=1e6, initializer_range=init_std, **TINY)
+    cfg = Qwen3Config(vocab_size=model_vocab_size(tok), rope_theta=1e6, initializer_range=init_std, **TINY)
     CausalLM(cfg, seed=seed).save_pretrained(ckpt)
     save_tokenizer(tok, ckpt)
     return data, ckpt

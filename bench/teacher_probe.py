@@ -21,7 +21,7 @@ import platform
 import time
 from pathlib import Path
 
-import _common  # noqa: F401  (puts the repository root on sys.path)
+import _common  # noqa: E402  (also puts the repository root on sys.path)
 
 
 def main(argv=None):
@@ -45,13 +45,12 @@ def main(argv=None):
     import torch
 
     from distill.model import CausalLM
-    from distill.pipeline import RECIPES, _checkpoints, _train_config
+    from distill.evaluate import evaluate_checkpoint
+    from distill.pipeline import RECIPES, _checkpoints, _train_config, constant_velocity_metrics
     from distill.presets import model_preset
-    from distill.tokenizer import save_tokenizer, train_tokenizer
+    from distill.tokenizer import model_vocab_size, save_tokenizer
     from distill.trainer import train
-    from distill.evaluate import evaluate_checkpoint, gt_dir_for
-    from planning_eval import baselines, load_ground_truth, load_info, load_messages, synthetic
-    from planning_eval.metrics import score
+    from planning_eval import synthetic
 
     torch.set_num_threads(args.threads)
     recipe = RECIPES["mini"]
@@ -64,9 +63,8 @@ def main(argv=None):
     if args.data is None and not os.path.isfile(os.path.join(data, "val.json")):
         synthetic.write_dataset(data, recipe.num_train, recipe.num_val, recipe.data_seed, num_test=recipe.num_test,
                                 max_objects=recipe.max_objects)
-    texts = [m["content"] for r in load_messages(os.path.join(data, "train.json")) for m in r["messages"]]
-    tok = train_tokenizer(texts, args.vocab or recipe.tokenizer_vocab, numbers=args.numbers)
-    shape = model_preset(recipe.teacher_model, -(-len(tok) // 64) * 64)
+    tok = _common.tokenizer_for(data, args.vocab or recipe.tokenizer_vocab, numbers=args.numbers)
+    shape = model_preset(recipe.teacher_model, model_vocab_size(tok))
     shape = dataclasses.replace(shape, **json.loads(args.model))
     model = CausalLM(shape, seed=args.seed)
     init = os.path.join(out, "init")
@@ -78,12 +76,13 @@ def main(argv=None):
                         group_by_length=recipe.teacher_group_by_length)
     cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, **json.loads(args.train)))
     t0 = time.perf_counter()
-    if (Path(cfg.out) / f"epoch_{epochs}").is_dir():  # trained before: score it again
+    if (Path(cfg.out) / f"epoch_{epochs}").is_dir():  # trained before: score it again, with its logged time
         with open(Path(cfg.out) / "metrics.jsonl") as f:
             history = [json.loads(line) for line in f]
+        t_train = sum(r["t_step"] for r in history)
     else:
         history = train(cfg)
-    t_train = time.perf_counter() - t0
+        t_train = time.perf_counter() - t0
 
     wanted = None if args.eval_epochs is None else {int(e) for e in args.eval_epochs.split(",")}
     rows = []
@@ -95,15 +94,13 @@ def main(argv=None):
                                 max_new_tokens=recipe.max_new_tokens, batch_size=recipe.eval_batch_size)
         rows.append({"name": ckpt.name, "stp3": m["stp3"]["l2"]["avg"], "uniad": m["uniad"]["l2"]["avg"],
                      "l2_per_step": m["l2_per_step"], "format_error_rate": m["format_error_rate"]})
-    tokens = [r["token"] for r in load_messages(os.path.join(data, "val.json"))]
-    cv = score(baselines.predict("constant_velocity", load_info(os.path.join(data, "cached_nuscenes_info.pkl")),
-                                 tokens), load_ground_truth(gt_dir_for(data, "val"), tokens=tokens), tokens=tokens)
+    cv = constant_velocity_metrics(data, "val")
     rows.append({"name": "constant_velocity", "stp3": cv["stp3"]["l2"]["avg"], "uniad": cv["uniad"]["l2"]["avg"],
                  "l2_per_step": cv["l2_per_step"], "format_error_rate": 0.0})
 
     device = f"cpu ({platform.processor() or platform.machine()}, {torch.get_num_threads()} threads)"
     print(f"\nteacher probe: {model.num_parameters():,} parameters, numbers={args.numbers}, {len(tok)} tokens, "
-          f"{len(history)} steps in {t_train:.0f} s on {device}; val ({len(tokens)} frames)")
+          f"{len(history)} steps in {t_train:.0f} s on {device}; val ({cv['n_frames']} frames)")
     print("| checkpoint | ST-P3 avg L2 | UniAD avg L2 | L2 0.5 ... 3 s | format errors |\n|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['name']} | {r['stp3']:.3f} | {r['uniad']:.3f} | "

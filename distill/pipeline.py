@@ -183,6 +183,18 @@ def _sweep(recipe: Recipe, out: Path, data: Path, name: str, run_dir: Path, log)
     return {"rows": rows, "best": best["checkpoint"], "best_name": best["name"]}
 
 
+def constant_velocity_metrics(data: Path, split: str) -> dict:
+    """``planning_eval.metrics.score`` of the constant-velocity baseline on every frame of ``split``."""
+    from distill.evaluate import gt_dir_for
+    from planning_eval import baselines, load_ground_truth, load_info, load_messages
+    from planning_eval.metrics import score
+
+    tokens = [r["token"] for r in load_messages(Path(data) / f"{split}.json")]
+    records = load_info(Path(data) / "cached_nuscenes_info.pkl")
+    return score(baselines.predict("constant_velocity", records, tokens),
+                 load_ground_truth(gt_dir_for(data, split), tokens=tokens), tokens=tokens)
+
+
 def _num_params(ckpt: str) -> int:
     from distill.model import CausalLM, Qwen3Config
 
@@ -212,7 +224,7 @@ def run_pipeline(recipe: Recipe, out: str | os.PathLike, *, log=print, stop_afte
 def _run(recipe: Recipe, out: Path, log, stop_after: str | None) -> dict:
     from distill.model import CausalLM
     from distill.presets import model_preset
-    from distill.tokenizer import load_tokenizer, save_tokenizer, train_tokenizer
+    from distill.tokenizer import load_tokenizer, model_vocab_size, save_tokenizer, train_tokenizer
     from planning_eval import load_messages, synthetic
 
     out.mkdir(parents=True, exist_ok=True)
@@ -238,7 +250,7 @@ def _run(recipe: Recipe, out: Path, log, stop_after: str | None) -> dict:
 
     def make_init():
         tok = load_tokenizer(out / "tokenizer")
-        vocab = -(-len(tok) // 64) * 64
+        vocab = model_vocab_size(tok)
         result = {}
         for role, preset, seed in (("teacher", recipe.teacher_model, 1), ("student", recipe.student_model, 2)):
             model = CausalLM(model_preset(preset, vocab), seed=seed)
@@ -272,20 +284,14 @@ def _run(recipe: Recipe, out: Path, log, stop_after: str | None) -> dict:
         best[name] = stage(f"{name}_sweep", functools.partial(_sweep, recipe, out, data, name, out / name, log))["best"]
 
     def test_stage():
-        from distill.evaluate import evaluate_checkpoint, gt_dir_for
-        from planning_eval import baselines, load_ground_truth, load_info
-        from planning_eval.metrics import score
+        from distill.evaluate import evaluate_checkpoint
 
         rows = {}
         for name in ROW_NAMES[:-1]:
             m = evaluate_checkpoint(best[name], data, "test", out / "eval" / "test" / name,
                                     max_new_tokens=recipe.max_new_tokens, batch_size=recipe.eval_batch_size)
             rows[name] = {"checkpoint": best[name], "params": _num_params(best[name]), **m}
-        tokens = [r["token"] for r in load_messages(data / "test.json")]
-        records = load_info(data / "cached_nuscenes_info.pkl")
-        cv = score(baselines.predict("constant_velocity", records, tokens),
-                   load_ground_truth(gt_dir_for(data, "test"), tokens=tokens), tokens=tokens)
-        rows["constant_velocity"] = {"checkpoint": None, "params": 0, **cv}
+        rows["constant_velocity"] = {"checkpoint": None, "params": 0, **constant_velocity_metrics(data, "test")}
         return {"rows": rows}
     test = stage("test", test_stage)
 

@@ -21,7 +21,7 @@ from distill.config import RunConfig
 from distill.data import read_messages
 from distill.model import CausalLM
 from distill.presets import MODEL_PRESETS, model_preset
-from distill.tokenizer import check_same_tokenizer, load_tokenizer, train_tokenizer
+from distill.tokenizer import check_same_tokenizer, load_tokenizer, model_vocab_size, train_tokenizer
 
 __all__ = ["is_model_dir", "resolve_tokenizer", "build_student", "load_teacher", "compute_dtype"]
 
@@ -70,7 +70,7 @@ def resolve_tokenizer(cfg: RunConfig, student_source: str):
 def build_student(cfg: RunConfig, student_source: str, tokenizer, teacher_vocab: int | None) -> CausalLM:
     """fp32 student on CPU (the caller moves / shards it)."""
     if student_source in MODEL_PRESETS:
-        vocab = teacher_vocab or -(-len(tokenizer) // 64) * 64
+        vocab = teacher_vocab or model_vocab_size(tokenizer)
         model = CausalLM(model_preset(student_source, vocab), seed=cfg.model.init_seed)
     else:
         model = CausalLM.from_pretrained(student_source, dtype=torch.float32)

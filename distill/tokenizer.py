@@ -23,6 +23,7 @@ import tempfile
 from typing import Iterable
 
 __all__ = ["SPECIAL_TOKENS", "QWEN3_NOTHINK_TEMPLATE", "train_tokenizer", "save_tokenizer", "load_tokenizer",
+           "model_vocab_size",
            "eos_token_ids", "pad_token_id", "check_same_tokenizer"]
 
 SPECIAL_TOKENS = ("<|endoftext|>", "<|im_start|>", "<|im_end|>", "<think>", "</think>")
@@ -87,6 +88,11 @@ def train_tokenizer(texts: Iterable[str], vocab_size: int = 1024, numbers: str =
                                    clean_up_tokenization_spaces=False)
     fast.chat_template = QWEN3_NOTHINK_TEMPLATE
     return fast
+
+
+def model_vocab_size(tokenizer, multiple: int = 64) -> int:
+    """Embedding rows of a model built for ``tokenizer``: its size rounded up to ``multiple``."""
+    return -(-len(tokenizer) // multiple) * multiple
 
 
 def save_tokenizer(tokenizer, path: str | os.PathLike) -> None:

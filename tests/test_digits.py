@@ -50,13 +50,13 @@ def test_decimal_tokens_count_as_one_fraction_each():
     from distill.digits import KINDS, _token_class, digit_losses
     from distill.model import CausalLM
     from distill.presets import model_preset
-    from distill.tokenizer import train_tokenizer
+    from distill.tokenizer import model_vocab_size, train_tokenizer
     from planning_eval import load_messages
 
     data = fixture_data()
     texts = [m["content"] for r in load_messages(os.path.join(data, "train.json")) for m in r["messages"]]
     tok = train_tokenizer(texts + [" ".join(f"{i % 7}.{i:02d}" for i in range(100))] * 20, 700, numbers="decimal")
-    model = CausalLM(model_preset("tiny-student", -(-len(tok) // 64) * 64), seed=0).eval()
+    model = CausalLM(model_preset("tiny-student", model_vocab_size(tok)), seed=0).eval()
     examples = load_examples(os.path.join(data, "val.json"), tok, max_prompt_tokens=4096, max_answer_tokens=4096)[:3]
     r = digit_losses(model, tok, examples, batch_size=2)
     frac, whole = KINDS.index("fraction"), KINDS.index("int")

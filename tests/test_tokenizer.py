@@ -38,7 +38,7 @@ def test_decimal_numbers_give_a_fraction_its_own_token():
     assert ".74" in pieces and ".58" in pieces  # frequent fractions are merged into one token
     assert all(not (p[0].isdigit() and "." in p) for p in pieces)  # never across the decimal point
     assert all(not any(c.isdigit() for c in p) or p.lstrip(".").isdigit() for p in pieces)  # digits stay apart
-    assert "".join(tok.decode([i]) for i in tok("12.74", add_special_tokens=False)["input_ids"][-1:]) == ".74"
+    assert tok.decode(tok("12.74", add_special_tokens=False)["input_ids"][-1:]) == ".74"
     with pytest.raises(ValueError, match="numbers must be one of"):
         train_tokenizer(TEXTS, 400, numbers="words")
 
