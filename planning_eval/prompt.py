@@ -52,7 +52,6 @@ SYSTEM_MESSAGE = (
     "- Meta Action\n"
     "- Trajectory (MOST IMPORTANT):\n"
     "  - [(x1,y1), (x2,y2), ... , (x6,y6)]\n"
-    "\n"
 )
 
 PERCEPTION_RANGE = 20.0  # m, objects with any |coordinate| beyond are not printed

@@ -31,7 +31,6 @@ Output
 - Meta Action
 - Trajectory (MOST IMPORTANT):
   - [(x1,y1), (x2,y2), ... , (x6,y6)]
-
 """
 
 
@@ -160,6 +159,16 @@ Trajectory:
 
 def test_system_message_exact():
     assert SYSTEM_MESSAGE == EXPECTED_SYSTEM
+    # GPT-Driver's system_message: 1,134 characters, a newline first and a single newline last
+    assert len(SYSTEM_MESSAGE) == 1134
+    assert SYSTEM_MESSAGE[0] == "\n" and SYSTEM_MESSAGE[1] == "*"
+    assert SYSTEM_MESSAGE.endswith("(x6,y6)]\n") and not SYSTEM_MESSAGE.endswith("\n\n")
+
+
+@pytest.mark.parametrize("record", [FRAME1, FRAME2, FRAME3])
+def test_no_message_ends_in_a_blank_line(record):
+    for m in render_messages(record):
+        assert not m["content"].endswith("\n\n"), m["role"]
 
 
 @pytest.mark.parametrize("record,user,assistant", [(FRAME1, USER1, ASSISTANT1), (FRAME2, USER2, ASSISTANT2), (FRAME3, USER3, ASSISTANT3)])
