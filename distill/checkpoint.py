@@ -1,8 +1,14 @@
 """Training checkpoints: an HF model directory plus the state to resume exactly.
 
-Layout of ``RUN/epoch_<k>/`` and ``RUN/step_<n>/`` (style.md 11):
+Layout of ``RUN/epoch_<k>/`` and ``RUN/step_<n>/``:
   * ``config.json``, ``model.safetensors`` (``distill.checkpoint_io``: HF names, loads in
     ``transformers.AutoModelForCausalLM``), the tokenizer files and chat template;
+  * the stop tokens where ``transformers`` generation reads them, so a checkpoint generates
+    correctly outside the project: ``config.json`` has ``eos_token_id`` ``<|im_end|>`` and
+    ``pad_token_id`` ``<|endoftext|>`` (ids a loaded real Qwen3 config already had are kept), and
+    ``generation_config.json`` has the stop set (``<|im_end|>``, ``<|endoftext|>``), the pad id and
+    the run's sampling settings (do_sample, temperature, top_k, top_p, max_new_tokens), over the
+    fields of the source model's own generation_config.json (``base_generation``);
   * ``run_config.json``: the resolved ``RunConfig``;
   * ``trainer_state.pt`` (if ``checkpoint.save_state``): step, epoch, optimizer (full, FQN-keyed),
     scheduler, RNG states (torch, CUDA, python, numpy) and the data position (= the global step:
@@ -23,11 +29,58 @@ import torch
 
 from distill.config import RunConfig, from_dict, to_dict
 
-__all__ = ["save_checkpoint", "write_run_config", "atomic_write_text", "load_trainer_state", "load_run_config", "rng_state", "set_rng_state",
-           "latest_checkpoint", "STATE_FILE", "RUN_CONFIG_FILE"]
+__all__ = ["save_checkpoint", "with_stop_ids", "generation_config", "read_generation_config", "write_run_config",
+           "atomic_write_text", "load_trainer_state", "load_run_config", "rng_state", "set_rng_state",
+           "latest_checkpoint", "STATE_FILE", "RUN_CONFIG_FILE", "GENERATION_CONFIG_FILE"]
 
 STATE_FILE = "trainer_state.pt"
 RUN_CONFIG_FILE = "run_config.json"
+GENERATION_CONFIG_FILE = "generation_config.json"
+
+
+def with_stop_ids(model_config, tokenizer):
+    """``model_config`` with ``eos_token_id`` = ``<|im_end|>`` and ``pad_token_id`` = ``<|endoftext|>``
+    where they are unset (a real Qwen3 chat config already has its own, which are kept)."""
+    import dataclasses
+
+    from distill.tokenizer import eos_token_ids, pad_token_id
+
+    eos = model_config.eos_token_id if model_config.eos_token_id is not None else eos_token_ids(tokenizer)[0]
+    pad = model_config.pad_token_id if model_config.pad_token_id is not None else pad_token_id(tokenizer)
+    return dataclasses.replace(model_config, eos_token_id=eos, pad_token_id=pad)
+
+
+def generation_config(tokenizer, sampling=None, base: dict | None = None) -> dict:
+    """The ``generation_config.json`` of a checkpoint: ``base`` (the source model's), then the stop
+    set (ours first, any further ids of ``base`` kept), the pad id and, with a
+    ``distill.config.SamplingConfig``, its sampling settings."""
+    from distill.tokenizer import eos_token_ids, pad_token_id
+
+    gen = dict(base or {})
+    old = gen.get("eos_token_id")
+    old = [] if old is None else [old] if isinstance(old, int) else list(old)
+    eos = list(eos_token_ids(tokenizer))
+    eos += [i for i in old if i not in eos]
+    gen.update(eos_token_id=eos if len(eos) > 1 else eos[0], pad_token_id=pad_token_id(tokenizer))
+    if sampling is not None:
+        gen.update(do_sample=True, temperature=sampling.temperature, top_k=sampling.top_k, top_p=sampling.top_p,
+                   max_new_tokens=sampling.max_new_tokens)
+    return dict(sorted(gen.items()))
+
+
+def read_generation_config(model_dir: str | os.PathLike) -> dict | None:
+    """A model directory's generation_config.json as a dict (None when it has none)."""
+    fn = os.path.join(os.fspath(model_dir), GENERATION_CONFIG_FILE)
+    if not os.path.isfile(fn):
+        return None
+    with open(fn) as f:
+        try:
+            d = json.load(f)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{fn} is not valid JSON: {e}") from None
+    if not isinstance(d, dict):
+        raise ValueError(f"{fn} must hold a JSON object, got {type(d).__name__}")
+    return d
 
 
 def rng_state() -> dict:
@@ -60,15 +113,19 @@ def write_run_config(path: str, cfg: RunConfig) -> None:
     atomic_write_text(path, json.dumps(to_dict(cfg), indent=2) + "\n")
 
 
-def save_checkpoint(path: str | os.PathLike, *, model_state: dict, model_config, tokenizer, run_config: RunConfig,
-                    trainer_state: dict | None = None) -> None:
+def save_checkpoint(path: str | os.PathLike, *, model_state: dict, model_config, tokenizer,
+                    run_config: RunConfig | None, trainer_state: dict | None = None,
+                    base_generation: dict | None = None) -> None:
     """Write one checkpoint directory atomically (call on rank 0 only).
 
     Args:
         model_state: full state dict, our parameter names (``distill.model.CausalLM``), any device.
         model_config: ``distill.model.Qwen3Config`` of the student.
         tokenizer: a ``transformers`` tokenizer (saved with its chat template).
+        run_config: written as run_config.json, its sampling settings into generation_config.json;
+            None for a model directory that no run wrote (no run_config.json, stop ids only).
         trainer_state: the resume state, or None to write a model-only checkpoint.
+        base_generation: the source model's generation_config.json fields, kept where ours are silent.
     """
     import dataclasses
 
@@ -81,9 +138,13 @@ def save_checkpoint(path: str | os.PathLike, *, model_state: dict, model_config,
     tmp = tempfile.mkdtemp(dir=parent, prefix="." + os.path.basename(path) + ".tmp-")
     try:
         dtype = str(next(iter(model_state.values())).dtype).replace("torch.", "")
-        save_hf_checkpoint(tmp, dataclasses.replace(model_config, torch_dtype=dtype).to_hf_dict(), model_state)
+        config = dataclasses.replace(with_stop_ids(model_config, tokenizer), torch_dtype=dtype)
+        save_hf_checkpoint(tmp, config.to_hf_dict(), model_state)
         save_tokenizer(tokenizer, tmp)
-        write_run_config(os.path.join(tmp, RUN_CONFIG_FILE), run_config)
+        gen = generation_config(tokenizer, None if run_config is None else run_config.sampling, base_generation)
+        atomic_write_text(os.path.join(tmp, GENERATION_CONFIG_FILE), json.dumps(gen, indent=2) + "\n")
+        if run_config is not None:
+            write_run_config(os.path.join(tmp, RUN_CONFIG_FILE), run_config)
         if trainer_state is not None:
             torch.save(trainer_state, os.path.join(tmp, STATE_FILE))
         if os.path.exists(path):  # replacing an older checkpoint of the same name

@@ -57,6 +57,9 @@ class ModelConfig:
     gradient_checkpointing: bool = False
     teacher_fsdp: bool = False  # shard the teacher too (default: replicated on every rank)
     init_seed: int = 0  # init of a preset model
+    # gkd / rl: a student directory whose chat template differs from the teacher's renders with the
+    # teacher's (logged) instead of failing; the paper copies the teacher's template to the student
+    adopt_teacher_template: bool = False
 
     def __post_init__(self) -> None:
         _check_choice("model", "precision", self.precision, ("auto", "bf16", "fp32"))
@@ -77,11 +80,15 @@ class DataConfig:
     group_by_length: bool = False  # batches of similar prompt + answer length (distill/batcher.py rule 7)
     tokenizer_vocab_size: int = 1024  # BPE trained for preset models only
     tokenizer_numbers: str = "digits"  # that BPE's number pieces: digits (Qwen's) | decimal (distill/tokenizer.py)
+    # qwen3_nothink: the paper's plain ChatML (LLaMA-Factory's template) | qwen3: Qwen3's stock template with
+    # thinking disabled (distill/chat.py); gkd / rl take the teacher's saved template, which must be of this kind
+    chat_template: str = "qwen3_nothink"
 
     def __post_init__(self) -> None:
         for name in ("max_prompt_tokens", "max_answer_tokens", "max_examples", "tokenizer_vocab_size"):
             _check_positive("data", name, getattr(self, name))
         _check_choice("data", "tokenizer_numbers", self.tokenizer_numbers, ("digits", "decimal"))
+        _check_choice("data", "chat_template", self.chat_template, ("qwen3_nothink", "qwen3"))
 
 
 @dataclass(frozen=True)
@@ -98,7 +105,10 @@ class TrainConfig:
     batch_size: int = 8  # global sequences per optimizer step
     micro_batch_size: int = 2  # largest per-rank micro-batch
     grad_clip: Optional[float] = 1.0
-    loss_norm: str = "global"  # global valid-token count of the step | legacy: TRL per-micro-batch mean
+    # global: sum over the step's valid tokens / their count (all micro-batches and ranks) | sequence: each
+    # sequence's token mean, averaged over the step's sequences (the paper's equations) | legacy: TRL's
+    # per-micro-batch token mean / accumulation steps (docs/method.md, "Normalisation")
+    loss_norm: str = "global"
     # TRL's SFTConfig.completion_only_loss: False (sft only) trains on every token of the conversation,
     # prompt included (a language-model warm-up); True supervises the answer alone
     completion_only_loss: bool = True
@@ -109,7 +119,7 @@ class TrainConfig:
         _check_positive("train", "warmup_steps", self.warmup_steps, allow_zero=True)
         for name in ("epochs", "max_steps", "batch_size", "micro_batch_size", "chunk_size", "grad_clip"):
             _check_positive("train", name, getattr(self, name))
-        _check_choice("train", "loss_norm", self.loss_norm, ("global", "legacy"))
+        _check_choice("train", "loss_norm", self.loss_norm, ("global", "sequence", "legacy"))
         if len(self.betas) != 2:
             raise ValueError(f"train.betas must have two values, got {self.betas!r}")
 

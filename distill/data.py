@@ -3,13 +3,15 @@
 Contract:
   * ``load_examples(path, tokenizer, max_prompt_tokens, max_answer_tokens)`` reads JSONL lines
     ``{"token": ..., "messages": [system, user, assistant]}`` (``token`` optional in real files),
-    renders each with the tokenizer's chat template in the Qwen3 no-think form and returns
-    ``Example``s: ``prompt_ids`` = the tokens of
-    ``<|im_start|>system\\n{S}<|im_end|>\\n<|im_start|>user\\n{U}<|im_end|>\\n``
-    ``<|im_start|>assistant\\n<think>\\n\\n</think>\\n\\n``
-    (``apply_chat_template(messages[:-1], add_generation_prompt=True, enable_thinking=False)``) and
-    ``answer_ids`` = the answer's tokens plus the closing ``<|im_end|>`` (the EOS the sampler stops
-    on): exactly the span a rollout from the prompt produces, and exactly what is supervised.
+    renders each with the tokenizer's chat template (``distill.chat``; thinking disabled) and
+    returns ``Example``s: ``prompt_ids`` = the tokens of the prompt with the generation prompt,
+    ``apply_chat_template(messages[:-1], add_generation_prompt=True, enable_thinking=False)``; under
+    ``qwen3_nothink`` that is
+    ``<|im_start|>system\\n{S}<|im_end|>\\n<|im_start|>user\\n{U}<|im_end|>\\n<|im_start|>assistant\\n``
+    (``qwen3`` adds ``<think>\\n\\n</think>\\n\\n``). ``answer_ids`` = every token the template writes
+    after it for the assistant turn, ``{A}<|im_end|>\\n``: all of it supervised, the ``\\n`` after the
+    stop token included, as LLaMA-Factory and TRL label it (``distill.chat`` says why a sampled row,
+    which stops at ``<|im_end|>``, has no such ``\\n``).
   * A prompt or answer over its limit raises ValueError naming the example; nothing is truncated.
   * ``collate(prompts, completions, pad_id)`` builds the training layout: each row is its prompt
     followed by its completion from column 0, right-padded, with attention and completion masks.
@@ -17,11 +19,8 @@ Contract:
     kernel with positions 0..L-1, exactly the positions the rollout used; an explicit
     left-padding mask is several times slower on CPU.)
 
-Deliberate deviations:
-  1. The ``\\n`` the template writes after the final ``<|im_end|>`` is dropped (it is never
-     supervised and nothing supervised attends to it).
-  2. The prompt's tokens must be a prefix of the full conversation's tokens; a template or BPE
-     merge that breaks this is an error rather than a silently shifted label span.
+Deliberate deviation: the prompt's tokens must be a prefix of the full conversation's tokens; a
+template or BPE merge that breaks this is an error rather than a silently shifted label span.
 """
 from __future__ import annotations
 
@@ -40,7 +39,7 @@ class Example:
     index: int  # position in the file: the example's identity for seeding and sharding
     token: str
     prompt_ids: tuple[int, ...]
-    answer_ids: tuple[int, ...]  # answer + <|im_end|>; all supervised
+    answer_ids: tuple[int, ...]  # the template's assistant turn: answer + <|im_end|> + "\n"; all supervised
     messages: tuple[dict, ...] = ()
 
 
@@ -66,7 +65,8 @@ def read_messages(path: str | os.PathLike) -> list[dict]:
 
 
 def render(tokenizer, messages: list[dict]) -> tuple[str, str]:
-    """(prompt text, full text) in the Qwen3 no-think form via the tokenizer's chat template."""
+    """(prompt text with the generation prompt, full text) by the tokenizer's chat template,
+    thinking disabled (``distill.chat``)."""
     prompt = tokenizer.apply_chat_template(messages[:-1], tokenize=False, add_generation_prompt=True,
                                            enable_thinking=False)
     full = tokenizer.apply_chat_template(messages, tokenize=False, enable_thinking=False)
@@ -92,10 +92,9 @@ def load_examples(path: str | os.PathLike, tokenizer, *, max_prompt_tokens: int,
         if list(f[:len(p)]) != list(p):
             raise ValueError(f"{where}: the prompt's tokens are not a prefix of the full conversation's "
                              "tokens (chat template or tokenizer merges across the answer boundary)")
-        rest = list(f[len(p):])
-        if im_end not in rest:
+        answer = list(f[len(p):])  # the assistant turn as the template writes it
+        if im_end not in answer:
             raise ValueError(f"{where}: the rendered answer has no closing <|im_end|>")
-        answer = rest[:len(rest) - rest[::-1].index(im_end)]  # up to and including the last <|im_end|>
         if len(p) > max_prompt_tokens:
             raise ValueError(f"{where}: prompt has {len(p)} tokens, over data.max_prompt_tokens="
                              f"{max_prompt_tokens} (answers are never truncated; raise the limit)")

@@ -68,6 +68,9 @@ class Recipe:
     # how the BPE cuts numbers (distill.tokenizer): "decimal" gives each two-decimal fraction one token. With
     # Qwen's one-digit pieces the tiny teacher never learnt the tenths of a waypoint (issue 6's note)
     tokenizer_numbers: str = "decimal"
+    chat_template: str = "qwen3_nothink"  # the paper's (distill.chat); every stage renders with it
+    # normalisation of the gkd and rl losses (train.loss_norm; the SFT stages keep "global")
+    distill_loss_norm: str = "global"
     teacher_model: str = "tiny-teacher"
     student_model: str = "tiny-student"
     batch_size: int = 8
@@ -141,9 +144,11 @@ def _train_config(recipe: Recipe, method: str, *, data: Path, out: Path, student
     return dataclasses.replace(
         cfg, seed=recipe.seed, out=str(out),
         data=dataclasses.replace(cfg.data, path=str(data), max_prompt_tokens=2048, max_answer_tokens=256,
-                                 max_examples=max_examples, group_by_length=group_by_length),
+                                 max_examples=max_examples, group_by_length=group_by_length,
+                                 chat_template=recipe.chat_template),
         train=dataclasses.replace(cfg.train, lr=lr, epochs=epochs, max_steps=max_steps, batch_size=recipe.batch_size,
-                                  micro_batch_size=recipe.micro_batch_size, warmup_steps=0),
+                                  micro_batch_size=recipe.micro_batch_size, warmup_steps=0,
+                                  loss_norm=recipe.distill_loss_norm if method in ("gkd", "rl") else "global"),
         sampling=dataclasses.replace(cfg.sampling, max_new_tokens=recipe.max_new_tokens),
         log=dataclasses.replace(cfg.log, every_steps=10),
     )
@@ -222,6 +227,7 @@ def run_pipeline(recipe: Recipe, out: str | os.PathLike, *, log=print, stop_afte
 
 
 def _run(recipe: Recipe, out: Path, log, stop_after: str | None) -> dict:
+    from distill.checkpoint import save_checkpoint
     from distill.model import CausalLM
     from distill.presets import model_preset
     from distill.tokenizer import load_tokenizer, model_vocab_size, save_tokenizer, train_tokenizer
@@ -243,9 +249,10 @@ def _run(recipe: Recipe, out: Path, log, stop_after: str | None) -> dict:
 
     def make_tokenizer():
         texts = [m["content"] for r in load_messages(data / "train.json") for m in r["messages"]]
-        tok = train_tokenizer(texts, recipe.tokenizer_vocab, numbers=recipe.tokenizer_numbers)
+        tok = train_tokenizer(texts, recipe.tokenizer_vocab, numbers=recipe.tokenizer_numbers,
+                              chat_template=recipe.chat_template)
         save_tokenizer(tok, out / "tokenizer")
-        return {"size": len(tok), "numbers": recipe.tokenizer_numbers}
+        return {"size": len(tok), "numbers": recipe.tokenizer_numbers, "chat_template": recipe.chat_template}
     stage("tokenizer", make_tokenizer)
 
     def make_init():
@@ -255,8 +262,8 @@ def _run(recipe: Recipe, out: Path, log, stop_after: str | None) -> dict:
         for role, preset, seed in (("teacher", recipe.teacher_model, 1), ("student", recipe.student_model, 2)):
             model = CausalLM(model_preset(preset, vocab), seed=seed)
             path = out / "init" / role
-            model.save_pretrained(path)
-            save_tokenizer(tok, path)
+            save_checkpoint(path, model_state=model.state_dict(), model_config=model.config, tokenizer=tok,
+                            run_config=None)
             result[role] = {"path": str(path), "preset": preset, "params": model.num_parameters()}
         return result
     init = stage("init", make_init)
@@ -308,10 +315,15 @@ def main(argv=None) -> dict:
     p.add_argument("--out", required=True)
     p.add_argument("--stop-after", choices=STAGES, default=None, help="stop once this stage is done")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    p.add_argument("--distill-loss-norm", choices=("global", "sequence", "legacy"), default=None,
+                   help="train.loss_norm of the gkd and rl stages (default: the recipe's)")
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    return run_pipeline(RECIPES[args.recipe], args.out, stop_after=args.stop_after)
+    recipe = RECIPES[args.recipe]
+    if args.distill_loss_norm:
+        recipe = dataclasses.replace(recipe, distill_loss_norm=args.distill_loss_norm)
+    return run_pipeline(recipe, args.out, stop_after=args.stop_after)
 
 
 if __name__ == "__main__":

@@ -4,9 +4,14 @@ Run presets:
   * ``tiny(method)``: CPU-sized runs that take seconds (tiny-teacher / tiny-student models,
     short sampling); the unit tests and the golden losses use it.
   * ``paper_teacher_sft(model_path)``, ``paper_gkd(student_path, teacher_path)``,
-    ``paper_rl(student_path, teacher_path)``: the seed paper's three settings (method.md section 6):
-    effective batch 8 with per-device micro-batches 4 / 2 / 1, lr 1e-4 / 5e-5 / 5e-5, 5 epochs,
-    a checkpoint per epoch, sampling temperature 0.9 (GKD) / 0.7 (RL), 512 new tokens.
+    ``paper_rl(student_path, teacher_path)``: the seed paper's three settings (docs/method.md,
+    "The paper's settings"): effective batch 8 with per-device micro-batches 4 / 2 / 1, lr 1e-4 /
+    5e-5 / 5e-5, 5 epochs, a checkpoint per epoch, sampling temperature 0.9 (GKD) / 0.7 (RL), 512
+    new tokens, the ``qwen3_nothink`` chat template. Normalisation: the teacher's SFT ``global``
+    (LLaMA-Factory trains through the HF Trainer, whose loss is the token mean over the
+    accumulation window); GKD and RL ``sequence``, the paper's equations (1 / |y| inside, then the
+    mean over the batch). The students adopt the teacher's saved template, as the paper copies it
+    into the student directories (``model.adopt_teacher_template``).
   * ``mini`` / ``smoke`` sized variants are ``dataclasses.replace`` of these (distill.pipeline).
 
 Model presets (``model_preset(name, vocab_size)``): ``tiny-teacher`` and ``tiny-student`` (about
@@ -73,28 +78,32 @@ def paper_teacher_sft(model_path: str) -> RunConfig:
     """Teacher SFT: Qwen3-8B, lr 1e-4, micro-batch 4 x accumulation 2, 5 epochs."""
     return RunConfig(
         method="sft", seed=42, model=ModelConfig(student=model_path),
-        data=DataConfig(max_prompt_tokens=2048, max_answer_tokens=512),
-        train=TrainConfig(lr=1e-4, epochs=5, batch_size=8, micro_batch_size=4),
+        data=DataConfig(max_prompt_tokens=2048, max_answer_tokens=512, chat_template="qwen3_nothink"),
+        train=TrainConfig(lr=1e-4, epochs=5, batch_size=8, micro_batch_size=4, loss_norm="global"),
     )
 
 
 def paper_gkd(student_path: str, teacher_path: str) -> RunConfig:
-    """GKD student: Qwen3-1.7B, lr 5e-5, 2 x 4, JSD beta 0.5, lambda 0.5 (coin), T=0.9, 512 new tokens."""
+    """GKD student: Qwen3-1.7B, lr 5e-5, 2 x 4, JSD beta 0.5, lambda 0.5 (coin), T=0.9, 512 new tokens,
+    per-sequence average."""
     return RunConfig(
-        method="gkd", seed=42, model=ModelConfig(student=student_path, teacher=teacher_path),
-        data=DataConfig(max_prompt_tokens=2048, max_answer_tokens=512),
-        train=TrainConfig(lr=5e-5, epochs=5, batch_size=8, micro_batch_size=2),
+        method="gkd", seed=42,
+        model=ModelConfig(student=student_path, teacher=teacher_path, adopt_teacher_template=True),
+        data=DataConfig(max_prompt_tokens=2048, max_answer_tokens=512, chat_template="qwen3_nothink"),
+        train=TrainConfig(lr=5e-5, epochs=5, batch_size=8, micro_batch_size=2, loss_norm="sequence"),
         gkd=GKDConfig(beta=0.5, lmbda=0.5, mixing="coin", temperature=1.0),
         sampling=SamplingConfig(temperature=0.9, top_k=0, top_p=1.0, max_new_tokens=512),
     )
 
 
 def paper_rl(student_path: str, teacher_path: str) -> RunConfig:
-    """RL student: Qwen3-1.7B, lr 5e-5, 1 x 8, sampled-token advantage, T=0.7, 512 new tokens."""
+    """RL student: Qwen3-1.7B, lr 5e-5, 1 x 8, sampled-token advantage, T=0.7, 512 new tokens,
+    per-sequence average."""
     return RunConfig(
-        method="rl", seed=42, model=ModelConfig(student=student_path, teacher=teacher_path),
-        data=DataConfig(max_prompt_tokens=2048, max_answer_tokens=512),
-        train=TrainConfig(lr=5e-5, epochs=5, batch_size=8, micro_batch_size=1),
+        method="rl", seed=42,
+        model=ModelConfig(student=student_path, teacher=teacher_path, adopt_teacher_template=True),
+        data=DataConfig(max_prompt_tokens=2048, max_answer_tokens=512, chat_template="qwen3_nothink"),
+        train=TrainConfig(lr=5e-5, epochs=5, batch_size=8, micro_batch_size=1, loss_norm="sequence"),
         sampling=SamplingConfig(temperature=0.7, top_k=0, top_p=1.0, max_new_tokens=512),
     )
 

@@ -189,7 +189,9 @@ def write_report(out: Path, recipe, stages: dict, rows: dict, best: dict) -> dic
         f"{rows['teacher']['params'] / max(rows['student_init']['params'], 1):.1f}x smaller). Best checkpoints "
         "chosen on val, scored here on the held-out test split; greedy decoding, "
         f"{recipe.max_new_tokens} new tokens. Tokenizer: a {stages.get('tokenizer', {}).get('size', '?')}-token BPE, "
-        f"numbers cut as `{recipe.tokenizer_numbers}` (distill.tokenizer).",
+        f"numbers cut as `{recipe.tokenizer_numbers}` (distill.tokenizer). Chat template "
+        f"`{recipe.chat_template}` (distill.chat); GKD and RL losses normalised `{recipe.distill_loss_norm}` "
+        "(train.loss_norm), the SFT stages `global`.",
         "",
         format_table([(_TITLES[n], rows[n]) for n in rows]),
         "## What this run shows",

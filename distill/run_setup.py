@@ -2,8 +2,10 @@
 
 Rules:
   1. A teacher (gkd, rl) must be an HF model directory (config.json + safetensors) carrying its
-     tokenizer and chat template; its tokenizer is the run's (the teacher's saved template is
-     reused for the student).
+     tokenizer and chat template; its tokenizer is the run's, and so is its saved template, which
+     must be of the kind ``data.chat_template`` names. A student directory's template must equal
+     it, unless ``model.adopt_teacher_template`` (``distill.chat`` rule 2).
+  1b. An SFT run renders with ``data.chat_template``, set on its tokenizer (``distill.chat`` rule 1).
   2. The student is a model preset name (``distill.presets.MODEL_PRESETS``; vocabulary = the
      teacher's, or for SFT a BPE trained on the training data by ``distill.tokenizer``) or a model
      directory with its own tokenizer, which must equal the teacher's.
@@ -17,6 +19,7 @@ import os
 
 import torch
 
+from distill.chat import check_student_template, set_chat_template, template_kind
 from distill.config import RunConfig
 from distill.data import read_messages
 from distill.model import CausalLM
@@ -48,7 +51,7 @@ def _check_teacher_path(path: str | None) -> str:
     return path
 
 
-def resolve_tokenizer(cfg: RunConfig, student_source: str):
+def resolve_tokenizer(cfg: RunConfig, student_source: str, log=print):
     """The run's tokenizer (rules 1-2); ``student_source`` is the preset name or a directory."""
     student_is_dir = student_source not in MODEL_PRESETS
     if student_is_dir and not is_model_dir(student_source):
@@ -57,14 +60,23 @@ def resolve_tokenizer(cfg: RunConfig, student_source: str):
     if cfg.method in ("gkd", "rl"):
         teacher_dir = _check_teacher_path(cfg.model.teacher)
         tok = load_tokenizer(teacher_dir)
+        kind = template_kind(tok)
+        if kind != cfg.data.chat_template:
+            raise ValueError(f"teacher {teacher_dir}: its saved chat template is {kind or 'of no known kind'}, but "
+                             f"data.chat_template is {cfg.data.chat_template!r}; distillation renders with the "
+                             "teacher's template" + (f": pass --data.chat_template={kind}" if kind else ""))
         if student_is_dir:
-            check_same_tokenizer(tok, load_tokenizer(student_source))
+            student_tok = load_tokenizer(student_source)
+            check_same_tokenizer(tok, student_tok)
+            check_student_template(student_tok, tok, adopt=cfg.model.adopt_teacher_template,
+                                   student=student_source, teacher=teacher_dir, log=log)
         return tok
     if student_is_dir:
-        return load_tokenizer(student_source)
+        return set_chat_template(load_tokenizer(student_source), cfg.data.chat_template)
     texts = [m["content"] for rec in read_messages(os.path.join(cfg.data.path, cfg.data.train_file))
              for m in rec["messages"]]
-    return train_tokenizer(texts, cfg.data.tokenizer_vocab_size, numbers=cfg.data.tokenizer_numbers)
+    return train_tokenizer(texts, cfg.data.tokenizer_vocab_size, numbers=cfg.data.tokenizer_numbers,
+                           chat_template=cfg.data.chat_template)
 
 
 def build_student(cfg: RunConfig, student_source: str, tokenizer, teacher_vocab: int | None) -> CausalLM:

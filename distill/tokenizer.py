@@ -8,21 +8,25 @@
      unknown characters);
   2. BPE merges on the training texts up to ``vocab_size`` (the 256 bytes always included);
   3. the special tokens ``<|endoftext|>`` (pad), ``<|im_start|>``, ``<|im_end|>`` (EOS), ``<think>``,
-     ``</think>``, and a Qwen3 chat template that renders thinking disabled: the generation prompt
-     is ``<|im_start|>assistant\\n<think>\\n\\n</think>\\n\\n``, and the last assistant turn is rendered
-     with the same empty think block before its content (what real Qwen3 renders).
+     ``</think>``, and a chat template of ``distill.chat`` (``qwen3_nothink``, the paper's plain ChatML,
+     by default; or ``qwen3``, Qwen3's stock form with an empty think block).
 ``save_tokenizer`` writes it so ``transformers.AutoTokenizer.from_pretrained(dir)`` loads it
-(tokenizer.json, tokenizer_config.json with the chat template); a checkpoint directory carries it.
+(tokenizer.json; the chat template both in tokenizer_config.json, where real Qwen3 checkpoints keep
+it, and in chat_template.jinja, which transformers 5 writes and reads first); a checkpoint
+directory carries it.
 Real checkpoints bring their own tokenizer and template; ``load_tokenizer`` reads either.
 """
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import tempfile
 from typing import Iterable
 
-__all__ = ["SPECIAL_TOKENS", "QWEN3_NOTHINK_TEMPLATE", "train_tokenizer", "save_tokenizer", "load_tokenizer",
+from distill.chat import CHAT_TEMPLATES, set_chat_template
+
+__all__ = ["SPECIAL_TOKENS", "train_tokenizer", "save_tokenizer", "load_tokenizer",
            "model_vocab_size",
            "eos_token_ids", "pad_token_id", "check_same_tokenizer"]
 
@@ -36,32 +40,10 @@ _DECIMAL_SPLIT = (r"(?i:'s|'t|'re|'ve|'m|'ll|'d)|[^\r\n\p{L}\p{N}]?\p{L}+|\.\p{N
                   r"| ?[^\s\p{L}\p{N}]+[\r\n]*|\s*[\r\n]+|\s+(?!\S)|\s+")
 NUMBER_SPLITS = {"digits": _QWEN_SPLIT, "decimal": _DECIMAL_SPLIT}
 
-# The parts of Qwen3's template that matter for system/user/assistant chats with thinking
-# disabled by default (``enable_thinking`` is honoured; absent means disabled here).
-QWEN3_NOTHINK_TEMPLATE = (
-    "{%- set ns = namespace(last_query=-1) -%}"
-    "{%- for m in messages -%}{%- if m['role'] == 'user' -%}{%- set ns.last_query = loop.index0 -%}{%- endif -%}"
-    "{%- endfor -%}"
-    "{%- for m in messages -%}"
-    "{%- if m['role'] == 'assistant' -%}"
-    "{{- '<|im_start|>assistant\\n' -}}"
-    "{%- if loop.index0 > ns.last_query -%}{{- '<think>\\n\\n</think>\\n\\n' -}}{%- endif -%}"
-    "{{- m['content'] + '<|im_end|>\\n' -}}"
-    "{%- else -%}"
-    "{{- '<|im_start|>' + m['role'] + '\\n' + m['content'] + '<|im_end|>\\n' -}}"
-    "{%- endif -%}"
-    "{%- endfor -%}"
-    "{%- if add_generation_prompt -%}"
-    "{{- '<|im_start|>assistant\\n' -}}"
-    "{%- if enable_thinking is not defined or enable_thinking is false -%}{{- '<think>\\n\\n</think>\\n\\n' -}}"
-    "{%- endif -%}"
-    "{%- endif -%}"
-)
-
-
-def train_tokenizer(texts: Iterable[str], vocab_size: int = 1024, numbers: str = "digits"):
-    """Train the BPE on ``texts``; returns a ``transformers.PreTrainedTokenizerFast`` with the
-    Qwen3 no-think chat template, EOS ``<|im_end|>`` and pad ``<|endoftext|>``.
+def train_tokenizer(texts: Iterable[str], vocab_size: int = 1024, numbers: str = "digits",
+                    chat_template: str = "qwen3_nothink"):
+    """Train the BPE on ``texts``; returns a ``transformers.PreTrainedTokenizerFast`` with the chat
+    template ``chat_template`` (``distill.chat.CHAT_TEMPLATES``), EOS ``<|im_end|>`` and pad ``<|endoftext|>``.
 
     ``numbers``: ``"digits"`` (Qwen's rule, every digit its own piece) or ``"decimal"`` (a number's
     integer digits are one piece and its decimal point with the next two digits another, so BPE can give
@@ -69,6 +51,8 @@ def train_tokenizer(texts: Iterable[str], vocab_size: int = 1024, numbers: str =
     from tokenizers import Regex, Tokenizer, decoders, models, normalizers, pre_tokenizers, trainers
     from transformers import PreTrainedTokenizerFast
 
+    if chat_template not in CHAT_TEMPLATES:
+        raise ValueError(f"chat_template must be one of {sorted(CHAT_TEMPLATES)}, got {chat_template!r}")
     if numbers not in NUMBER_SPLITS:
         raise ValueError(f"numbers must be one of {sorted(NUMBER_SPLITS)}, got {numbers!r}")
     min_size = 256 + len(SPECIAL_TOKENS)
@@ -86,8 +70,7 @@ def train_tokenizer(texts: Iterable[str], vocab_size: int = 1024, numbers: str =
     tok.train_from_iterator(texts, trainer=trainer)
     fast = PreTrainedTokenizerFast(tokenizer_object=tok, eos_token="<|im_end|>", pad_token="<|endoftext|>",
                                    clean_up_tokenization_spaces=False)
-    fast.chat_template = QWEN3_NOTHINK_TEMPLATE
-    return fast
+    return set_chat_template(fast, chat_template)
 
 
 def model_vocab_size(tokenizer, multiple: int = 64) -> int:
@@ -103,10 +86,26 @@ def save_tokenizer(tokenizer, path: str | os.PathLike) -> None:
     tmp = tempfile.mkdtemp(dir=path, prefix=".tokenizer.")
     try:
         tokenizer.save_pretrained(tmp)
+        _template_into_config(tokenizer, tmp)
         for name in sorted(os.listdir(tmp)):
             os.replace(os.path.join(tmp, name), os.path.join(path, name))
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _template_into_config(tokenizer, path: str) -> None:
+    """Also write the chat template into tokenizer_config.json, where real Qwen3 checkpoints keep it
+    (transformers 5 writes it to chat_template.jinja only)."""
+    template = getattr(tokenizer, "chat_template", None)
+    config = os.path.join(path, "tokenizer_config.json")
+    if not isinstance(template, str) or not os.path.isfile(config):
+        return
+    with open(config) as f:
+        d = json.load(f)
+    d["chat_template"] = template
+    with open(config, "w") as f:
+        json.dump(d, f, indent=2, ensure_ascii=False)
+        f.write("\n")
 
 
 def load_tokenizer(path: str | os.PathLike):

@@ -7,20 +7,23 @@ Per optimizer step (method.md sections 1-5):
      all-gather per unit; a bf16 copy under mixed precision; the student itself on fp32 CPU),
      then sample each on-policy row from its prompt in eval/inference mode with the explicit
      sampling config. ``seq_kd`` samples the teacher for the off-policy rows.
-  3. Token count: N = valid (supervised) tokens of the whole step, all micro-batches and ranks.
+  3. Counts of the whole step, all micro-batches and ranks: N = valid (supervised) tokens, and the
+     number of sequences (for ``train.loss_norm=sequence``).
   4. Per micro-batch: teacher scoring (frozen, eval, no grad, the same token ids), student
      forward, fused loss on (hidden states, LM-head weight) with row i predicting token i+1:
      sft = cross-entropy on the answer; gkd = generalized JSD (beta, tau); rl = sampled-token
      advantage at the sampling temperature (``rl.logprob_temperature``). Each loss is a sum over
-     the micro-batch's valid tokens divided by N; backward with gradient sync only on the last.
+     the micro-batch's valid tokens divided by N (``global``), or a sum of each sequence's token
+     mean divided by the step's sequence count (``sequence``, the paper's equations); backward
+     with gradient sync only on the last.
   5. Optimizer: global grad-norm clipping, AdamW, linear schedule (optional warmup).
   6. Logging (rank 0): a line per step, ``RUN/metrics.jsonl``, a tqdm bar; checkpoints per epoch
      and every ``checkpoint.every_steps``.
 
 Deliberate deviations:
-  1. Normalisation by the global token count (so results do not depend on how the batch is split
-     or on the world size); ``train.loss_norm=legacy`` restores TRL's per-micro-batch mean divided
-     by the accumulation steps.
+  1. Normalisation by the global token count by default (so results do not depend on how the batch
+     is split or on the world size; ``sequence`` shares that property); ``train.loss_norm=legacy``
+     restores TRL's per-micro-batch mean divided by the accumulation steps.
   2. FSDP2 averages gradients over ranks, so each rank's loss is multiplied by the world size.
   3. With ``sampling.per_example_seed`` (default) a rank's on-policy rows are sampled in one
      batched ``rollout.generate`` call with one seed per row, f(seed, step, example): each row's
@@ -43,7 +46,8 @@ import rollout
 from distill import distributed as dd
 from distill.batcher import Batcher, derive_seed
 from distill.checkpoint import (STATE_FILE, atomic_write_text, latest_checkpoint, load_run_config,
-                                load_trainer_state, rng_state, save_checkpoint, set_rng_state, write_run_config)
+                                load_trainer_state, read_generation_config, rng_state, save_checkpoint,
+                                set_rng_state, write_run_config)
 from distill.config import RunConfig, config_diff, format_config
 from distill.data import collate, load_examples
 from distill.model import CausalLM
@@ -122,7 +126,7 @@ def train(cfg: RunConfig, *, resume: str | None = None) -> list[dict]:
             torch.distributed.barrier()
         tokenizer = load_tokenizer(tok_dir)
     else:
-        tokenizer = resolve_tokenizer(cfg, source)
+        tokenizer = resolve_tokenizer(cfg, source, log=print if d.is_main else lambda *_: None)
     teacher = None
     if cfg.method in ("gkd", "rl"):
         teacher = load_teacher(cfg, d.device, dtype)
@@ -136,6 +140,7 @@ def train(cfg: RunConfig, *, resume: str | None = None) -> list[dict]:
     teacher_infer = (_inference_copy(teacher, d.device, dtype) if teacher is not None and cfg.gkd.seq_kd
                      and cfg.model.teacher_fsdp and d.enabled else teacher)
     eos, pad = eos_token_ids(tokenizer), pad_token_id(tokenizer)
+    base_generation = read_generation_config(source) if os.path.isdir(source) else None
 
     examples = load_examples(os.path.join(cfg.data.path, cfg.data.train_file), tokenizer,
                              max_prompt_tokens=cfg.data.max_prompt_tokens,
@@ -229,12 +234,14 @@ def train(cfg: RunConfig, *, resume: str | None = None) -> list[dict]:
             supervised = comp if cfg.train.completion_only_loss else attn  # attn: every token after the first
             batches.append({k: v.to(d.device) for k, v in dict(tokens=tokens, attn=attn, mask=supervised[:, 1:],
                                                                lp=lp[:, 1:], on=on).items()})
-        counts = torch.tensor([sum(int(b["mask"].sum()) for b in batches), sum(int(b["attn"].sum()) for b in batches)],
-                              dtype=torch.float64, device=d.device)
-        n_valid, n_tokens = (int(x) for x in dd.all_reduce_sum(counts, d).tolist())
-        if cfg.train.loss_norm == "global":
+        counts = torch.tensor([sum(int(b["mask"].sum()) for b in batches), sum(int(b["attn"].sum()) for b in batches),
+                               sum(int(b["mask"].any(-1).sum()) for b in batches)], dtype=torch.float64, device=d.device)
+        n_valid, n_tokens, n_seqs = (int(x) for x in dd.all_reduce_sum(counts, d).tolist())
+        if cfg.train.loss_norm == "global":  # sum over the step's valid tokens / their count
             num_tokens, scale = max(n_valid, 1), float(d.world_size)
-        else:
+        elif cfg.train.loss_norm == "sequence":  # each sequence's token mean / the step's sequence count
+            num_tokens, scale = max(n_seqs, 1), float(d.world_size)
+        else:  # legacy: TRL's per-micro-batch token mean / accumulation steps
             num_tokens, scale = None, 1.0 / accum
 
         # ---- per micro-batch: teacher scoring -> loss -> backward ---------------------------
@@ -258,7 +265,9 @@ def train(cfg: RunConfig, *, resume: str | None = None) -> list[dict]:
             if use_autocast:  # the final norm returns fp32 under autocast; the loss upcasts its logits itself
                 h_s = h_s.to(dtype)
             w_s = student.lm_head_weight.to(h_s.dtype)  # (V, H)
-            common = dict(num_tokens=num_tokens, chunk_size=cfg.train.chunk_size, return_metrics=True)
+            weights = losses.sequence_weights(mask) if cfg.train.loss_norm == "sequence" else None
+            common = dict(num_tokens=num_tokens, chunk_size=cfg.train.chunk_size, weights=weights,
+                          return_metrics=True)
             if cfg.method == "sft":
                 loss, met = losses.fused_linear_cross_entropy(h_s, w_s, targets, mask, **common)
                 kl, ent = 0.0, met["entropy"]
@@ -340,7 +349,8 @@ def train(cfg: RunConfig, *, resume: str | None = None) -> list[dict]:
                                                    "rng": rng_state(), "world_size": d.world_size}
                 for name in names:
                     save_checkpoint(os.path.join(cfg.out, name), model_state=msd, model_config=student.config,
-                                    tokenizer=tokenizer, run_config=cfg, trainer_state=tstate)
+                                    tokenizer=tokenizer, run_config=cfg, trainer_state=tstate,
+                                    base_generation=base_generation)
                     _log(f"saved {os.path.join(cfg.out, name)}", d, bar)
             if d.enabled:
                 torch.distributed.barrier()

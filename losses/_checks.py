@@ -64,6 +64,15 @@ def check_mask(mask, lead_shape: torch.Size, name: str = "mask") -> None:
         raise ValueError(f"{name}: expected shape {tuple(lead_shape)} (the logits' leading shape), got {tuple(mask.shape)}")
 
 
+def check_weights(weights, lead_shape: torch.Size, name: str = "weights") -> None:
+    """``weights``: None or a floating tensor of the leading shape (per-position loss weights)."""
+    if weights is None:
+        return
+    check_tensor(weights, name, floating=True)
+    if weights.shape != lead_shape:
+        raise ValueError(f"{name}: expected shape {tuple(lead_shape)} (the leading shape), got {tuple(weights.shape)}")
+
+
 def check_logit_pair(student_logits, teacher_logits) -> None:
     check_tensor(student_logits, "student_logits", floating=True, min_dim=1)
     check_tensor(teacher_logits, "teacher_logits", floating=True, min_dim=1)

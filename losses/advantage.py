@@ -3,8 +3,9 @@
 With s = log_softmax(z_S / tau), t = log_softmax(z_T / tau) and y_n the student's sampled token:
 
 1. A_n = stopgrad(t[y_n] - s[y_n]) (teacher-minus-student log-prob of the sampled token).
-2. Loss = -(1 / D) * sum over valid n of A_n * s[y_n]; D = ``num_tokens`` or the valid count
-   (per token, not per sequence; see ``_rows``). No KL penalty, clipping, ratio or baseline.
+2. Loss = -(1 / D) * sum over valid n of w_n * A_n * s[y_n]; D = ``num_tokens`` or the valid count,
+   w_n = ``weights`` (default 1: per token; ``sequence_weights`` gives the paper's per-sequence
+   average; see ``_rows``). No KL penalty, clipping, ratio or baseline.
 3. Both log-probs use logits / tau; the OPSD code uses the sampling temperature. Default tau = 1.
 4. Per-row gradient w.r.t. the raw student logits (used by the fused loss):
    d(-A s[y])/dz_S = (A / tau) * (S - onehot(y)).
@@ -24,9 +25,10 @@ from ._checks import (
     check_temperature,
     check_token_ids,
     check_token_range,
+    check_weights,
     compute_dtype,
 )
-from ._rows import denominator, valid_ids, valid_rows
+from ._rows import denominator, valid_ids, valid_rows, valid_weights
 from .jsd import scaled_log_softmax
 
 
@@ -38,6 +40,7 @@ def sampled_token_advantage(
     *,
     temperature: float = 1.0,
     num_tokens=None,
+    weights: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """RL-baseline loss on plain logits; differentiable w.r.t. ``student_logits`` only.
 
@@ -49,6 +52,7 @@ def sampled_token_advantage(
         mask: (...) bool valid positions; None means all valid.
         temperature: tau > 0 dividing both logits.
         num_tokens: the reduction's D; None -> valid count here.
+        weights: (...) float per-position weights w_n; None -> 1.
     Returns:
         0-dim fp32 (fp64 for fp64 input) tensor, equation 2.
     """
@@ -58,6 +62,7 @@ def sampled_token_advantage(
     check_token_ids(tokens, lead, "tokens")
     temperature = check_temperature(temperature)
     check_num_tokens(num_tokens)
+    check_weights(weights, lead)
     dtype = compute_dtype(student_logits.dtype, teacher_logits.dtype)
     y = valid_ids(tokens, mask)[:, None]  # (R, 1)
     check_token_range(y, student_logits.shape[-1], "tokens")
@@ -65,6 +70,9 @@ def sampled_token_advantage(
     with torch.no_grad():
         t_y = scaled_log_softmax(valid_rows(teacher_logits, mask), temperature, dtype).gather(1, y)
         advantage = t_y - s_y
+    w = valid_weights(weights, mask)
+    if w is not None:
+        advantage = advantage * w.to(dtype)[:, None]
     return -(advantage * s_y).sum() / denominator(y.shape[0], num_tokens)
 
 

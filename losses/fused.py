@@ -9,7 +9,8 @@ never exist. One ``torch.autograd.Function`` serves all three:
    the closed-form gradient g = dloss_row/dz_S (jsd.py eq. 5, advantage.py eq. 4,
    cross_entropy.py eq. 3). Then dL/dh_S = g W_S and dL/dW_S += g^T h_S (accumulated in fp32);
    the chunk is freed. Only the two gradients are kept.
-2. Reduction: loss = sum of rows / D, gradients / D (``_rows``: D = num_tokens or valid count).
+2. Reduction: loss = sum of w_r * row loss / D, gradients w_r * g / D (``_rows``: D = num_tokens
+   or the valid count; w = the per-position ``weights``, gathered with the valid rows, 1 when None).
 3. Backward only scales the saved gradients by the incoming gradient. Teacher hidden states and
    weights get no gradient; teacher hidden size may differ from the student's.
 4. Gradients are returned in the input dtypes. With ``return_metrics=True`` the kernels also
@@ -45,6 +46,7 @@ from ._checks import (
     check_temperature,
     check_token_ids,
     check_token_range,
+    check_weights,
     compute_dtype,
 )
 from ._rows import denominator
@@ -63,19 +65,22 @@ def default_chunk_size(vocab_size: int, device: torch.device | str = "cpu") -> i
     return max(1, elements // vocab_size)
 
 
-def _chunked_forward(kernel, hs, ws, ht, wt, targets, mask, num_tokens, chunk_size, need_h, need_w, metrics_out):
+def _chunked_forward(kernel, hs, ws, ht, wt, targets, mask, weights, num_tokens, chunk_size, need_h, need_w,
+                     metrics_out):
     """Equations 1-2. Returns (loss 0-dim, grad of hs or None, grad of ws or None)."""
     lead, H = hs.shape[:-1], hs.shape[-1]
     dtype = compute_dtype(hs.dtype, ws.dtype, *(() if ht is None else (ht.dtype, wt.dtype)))
     hs_v = hs.reshape(-1, H)  # (N, H)
     ht_v = None if ht is None else ht.reshape(-1, ht.shape[-1])  # (N, K)
     y_v = None if targets is None else targets.reshape(-1).long()  # (N,)
+    w_v = None if weights is None else weights.reshape(-1).to(dtype)  # (N,)
     rows = None
     if mask is not None:
         rows = mask.reshape(-1).nonzero().squeeze(1)  # (R,)
         hs_v = hs_v.index_select(0, rows)  # (R, H)
         ht_v = None if ht_v is None else ht_v.index_select(0, rows)  # (R, K)
         y_v = None if y_v is None else y_v.index_select(0, rows)  # (R,)
+        w_v = None if w_v is None else w_v.index_select(0, rows)  # (R,)
     if y_v is not None:
         check_token_range(y_v, ws.shape[0], "tokens" if ht is not None else "targets")
     R = hs_v.shape[0]
@@ -94,6 +99,11 @@ def _chunked_forward(kernel, hs, ws, ht, wt, targets, mask, num_tokens, chunk_si
             need_grad=need_h or need_w,
             need_metrics=metrics_out is not None,
         )
+        if w_v is not None:
+            w_c = w_v[start : start + C]  # (C,)
+            loss_rows = loss_rows * w_c
+            if g is not None:
+                g.mul_(w_c[:, None].to(g.dtype))
         loss += loss_rows.sum()
         for key, value in m.items():
             sums[key] = sums[key] + value.sum() if key in sums else value.sum()
@@ -127,7 +137,8 @@ class _FusedLinearLoss(torch.autograd.Function):
     def forward(ctx, student_hidden, student_weight, teacher_hidden, teacher_weight, plan):
         loss, grad_h, grad_w = _chunked_forward(
             plan["kernel"], student_hidden, student_weight, teacher_hidden, teacher_weight, plan["targets"],
-            plan["mask"], plan["num_tokens"], plan["chunk_size"], plan["need_h"], plan["need_w"], plan["metrics"],
+            plan["mask"], plan["weights"], plan["num_tokens"], plan["chunk_size"], plan["need_h"], plan["need_w"],
+            plan["metrics"],
         )
         ctx.save_for_backward(grad_h, grad_w)
         return loss
@@ -139,10 +150,11 @@ class _FusedLinearLoss(torch.autograd.Function):
         return tuple(None if g is None else g * grad_loss.to(g.dtype) for g in ctx.saved_tensors) + (None,) * 3
 
 
-def _run(kernel, hs, ws, ht, wt, targets, mask, num_tokens, chunk_size, return_metrics):
+def _run(kernel, hs, ws, ht, wt, targets, mask, weights, num_tokens, chunk_size, return_metrics):
     grad_on = torch.is_grad_enabled()
     plan = {
-        "kernel": kernel, "targets": targets, "mask": mask, "num_tokens": num_tokens, "chunk_size": chunk_size,
+        "kernel": kernel, "targets": targets, "mask": mask, "weights": weights, "num_tokens": num_tokens,
+        "chunk_size": chunk_size,
         "need_h": grad_on and hs.requires_grad, "need_w": grad_on and ws.requires_grad,
         "metrics": {} if return_metrics else None,
     }
@@ -150,8 +162,9 @@ def _run(kernel, hs, ws, ht, wt, targets, mask, num_tokens, chunk_size, return_m
     return (loss, plan["metrics"]) if return_metrics else loss
 
 
-def _check_common(hidden, mask, num_tokens, chunk_size):
+def _check_common(hidden, mask, weights, num_tokens, chunk_size):
     check_mask(mask, hidden.shape[:-1])
+    check_weights(weights, hidden.shape[:-1])
     check_num_tokens(num_tokens)
     check_chunk_size(chunk_size)
 
@@ -159,7 +172,7 @@ def _check_common(hidden, mask, num_tokens, chunk_size):
 def fused_linear_jsd(
     student_hidden, student_weight, teacher_hidden, teacher_weight, mask=None, *,
     beta: float = 0.5, temperature: float = 1.0, num_tokens=None, chunk_size: int | None = None,
-    tokens=None, return_metrics: bool = False,
+    tokens=None, weights=None, return_metrics: bool = False,
 ):
     """generalized_jsd(student_hidden @ student_weight.T, teacher_hidden @ teacher_weight.T, ...), chunked.
 
@@ -169,49 +182,52 @@ def fused_linear_jsd(
         mask: leading-shape bool valid positions, None = all. beta, temperature, num_tokens: as in
             ``generalized_jsd``. chunk_size: rows per chunk, None = ``default_chunk_size(V)``.
         tokens: optional sampled ids (leading shape), only for the ``kl_estimate`` metric.
+        weights: optional float per-position loss weights (leading shape; ``losses.sequence_weights``
+            for the per-sequence average); the metrics stay plain means over the valid rows.
         return_metrics: also return {"student_entropy", "kl_estimate" (if tokens)} 0-dim tensors.
     Returns:
         0-dim loss (fp32; fp64 for fp64 inputs), or (loss, metrics) with ``return_metrics``.
     """
     check_teacher_linear(student_hidden, student_weight, teacher_hidden, teacher_weight)
-    _check_common(student_hidden, mask, num_tokens, chunk_size)
+    _check_common(student_hidden, mask, weights, num_tokens, chunk_size)
     if tokens is not None:
         check_token_ids(tokens, student_hidden.shape[:-1], "tokens")
     kernel = functools.partial(jsd_chunk_kernel, beta=check_beta(beta), temperature=check_temperature(temperature))
-    return _run(kernel, student_hidden, student_weight, teacher_hidden, teacher_weight, tokens, mask,
+    return _run(kernel, student_hidden, student_weight, teacher_hidden, teacher_weight, tokens, mask, weights,
                 num_tokens, chunk_size, return_metrics)
 
 
 def fused_linear_advantage(
     student_hidden, student_weight, teacher_hidden, teacher_weight, tokens, mask=None, *,
-    temperature: float = 1.0, num_tokens=None, chunk_size: int | None = None, return_metrics: bool = False,
+    temperature: float = 1.0, num_tokens=None, chunk_size: int | None = None, weights=None,
+    return_metrics: bool = False,
 ):
-    """sampled_token_advantage on hidden @ weight.T, chunked (shapes as in ``fused_linear_jsd``).
+    """sampled_token_advantage on hidden @ weight.T, chunked (shapes and ``weights`` as in ``fused_linear_jsd``).
 
     ``tokens`` (leading shape) integer sampled ids; row i predicts tokens[i]. With
     ``return_metrics`` returns (loss, {"kl_estimate", "student_entropy"}).
     """
     check_teacher_linear(student_hidden, student_weight, teacher_hidden, teacher_weight)
-    _check_common(student_hidden, mask, num_tokens, chunk_size)
+    _check_common(student_hidden, mask, weights, num_tokens, chunk_size)
     check_token_ids(tokens, student_hidden.shape[:-1], "tokens")
     kernel = functools.partial(advantage_chunk_kernel, temperature=check_temperature(temperature))
-    return _run(kernel, student_hidden, student_weight, teacher_hidden, teacher_weight, tokens, mask,
+    return _run(kernel, student_hidden, student_weight, teacher_hidden, teacher_weight, tokens, mask, weights,
                 num_tokens, chunk_size, return_metrics)
 
 
 def fused_linear_cross_entropy(
-    hidden, weight, targets, mask=None, *, num_tokens=None, chunk_size: int | None = None,
+    hidden, weight, targets, mask=None, *, num_tokens=None, chunk_size: int | None = None, weights=None,
     return_metrics: bool = False,
 ):
     """SFT loss: sum over valid rows of -log softmax(hidden @ weight.T)[target] / D, chunked.
 
     Args:
         hidden: (N, H) or (B, T, H); weight: (V, H); targets: leading-shape integer ids (masked
-            positions may hold anything, e.g. -100); mask, num_tokens, chunk_size as above.
+            positions may hold anything, e.g. -100); mask, num_tokens, chunk_size, weights as above.
         return_metrics: also return {"entropy", "accuracy"} (means over valid rows).
     """
     check_linear_pair(hidden, weight, "hidden", "weight")
-    _check_common(hidden, mask, num_tokens, chunk_size)
+    _check_common(hidden, mask, weights, num_tokens, chunk_size)
     check_token_ids(targets, hidden.shape[:-1], "targets")
-    return _run(cross_entropy_chunk_kernel, hidden, weight, None, None, targets, mask,
+    return _run(cross_entropy_chunk_kernel, hidden, weight, None, None, targets, mask, weights,
                 num_tokens, chunk_size, return_metrics)

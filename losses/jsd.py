@@ -11,7 +11,8 @@ With s = log_softmax(z_S / tau), t = log_softmax(z_T / tau) over the vocabulary,
    dJSD/dz_S = (1 / tau) * S * (r - sum_v S r), r = (1 - beta)(s - log M) for 0 < beta < 1,
    r = s - t for beta = 1; and (1 / tau) * (S - T) for beta = 0. The loss gradient is this
    divided by the reduction's D (see ``_rows``). The teacher gets no gradient.
-6. Reduction: sum over valid positions / D (``num_tokens`` or the valid count; ``_rows``).
+6. Reduction: sum over valid positions of w_n * JSD_n / D (``weights``, default 1; ``num_tokens``
+   or the valid count; ``_rows``).
 
 Deliberate deviations from TRL: the normalisation is explicit (``num_tokens``) rather than always
 the micro-batch mean; compute is fp32 for half/bf16 inputs and fp64 for fp64 inputs (TRL computes
@@ -25,8 +26,9 @@ import math
 
 import torch
 
-from ._checks import check_beta, check_logit_pair, check_mask, check_num_tokens, check_temperature, compute_dtype
-from ._rows import denominator, valid_rows
+from ._checks import (check_beta, check_logit_pair, check_mask, check_num_tokens, check_temperature, check_weights,
+                      compute_dtype)
+from ._rows import denominator, valid_rows, valid_weights
 
 
 def scaled_log_softmax(logits: torch.Tensor, temperature: float, dtype: torch.dtype) -> torch.Tensor:
@@ -55,6 +57,7 @@ def generalized_jsd(
     beta: float = 0.5,
     temperature: float = 1.0,
     num_tokens=None,
+    weights: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """GKD loss on plain logits; differentiable w.r.t. ``student_logits`` only.
 
@@ -65,20 +68,27 @@ def generalized_jsd(
         beta: in [0, 1]; 0 -> KL(T||S), 1 -> KL(S||T), else the generalized JSD.
         temperature: tau > 0 dividing both logits.
         num_tokens: the reduction's D (global valid-token count); None -> valid count here.
+        weights: (...) float per-position weights w_n (``sequence_weights`` for the per-sequence
+            average); None -> 1.
     Returns:
-        0-dim fp32 (fp64 for fp64 input) tensor: sum over valid positions of JSD_beta / D.
+        0-dim fp32 (fp64 for fp64 input) tensor: sum over valid positions of w_n * JSD_beta / D.
     """
     check_logit_pair(student_logits, teacher_logits)
     check_mask(mask, student_logits.shape[:-1])
     beta = check_beta(beta)
     temperature = check_temperature(temperature)
     check_num_tokens(num_tokens)
+    check_weights(weights, student_logits.shape[:-1])
     dtype = compute_dtype(student_logits.dtype, teacher_logits.dtype)
     zs = valid_rows(student_logits, mask)  # (R, V)
     zt = valid_rows(teacher_logits.detach(), mask)  # (R, V)
     s = scaled_log_softmax(zs, temperature, dtype)
     t = scaled_log_softmax(zt, temperature, dtype)
-    return jsd_per_token(s, t, beta).sum() / denominator(zs.shape[0], num_tokens)
+    per_token = jsd_per_token(s, t, beta)  # (R,)
+    w = valid_weights(weights, mask)
+    if w is not None:
+        per_token = per_token * w.to(dtype)
+    return per_token.sum() / denominator(zs.shape[0], num_tokens)
 
 
 def jsd_chunk_kernel(

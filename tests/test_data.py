@@ -1,4 +1,5 @@
-"""distill.data: Qwen3 no-think rendering, answer-only labels, limits, collation."""
+"""distill.data: rendering by the chat template, answer-only labels, limits, collation."""
+import copy
 import json
 
 import pytest
@@ -14,16 +15,23 @@ def tok():
     return train_tokenizer([m["content"] for r in HAND_WRITTEN for m in r["messages"]] * 5, 400)
 
 
-def test_labels_cover_only_the_answer_and_eos(tmp_path, tok):
+@pytest.mark.parametrize("template,generation_prompt", [("qwen3_nothink", "<|im_start|>assistant\n"),
+                                                        ("qwen3", "<|im_start|>assistant\n<think>\n\n</think>\n\n")])
+def test_labels_cover_the_assistant_turn(tmp_path, tok, template, generation_prompt):
+    from distill.chat import set_chat_template
+
+    tok = set_chat_template(copy.deepcopy(tok), template)
     path = write_jsonl(str(tmp_path / "train.json"), HAND_WRITTEN)
     exs = load_examples(path, tok, max_prompt_tokens=1000, max_answer_tokens=1000)
     assert [e.token for e in exs] == ["a" * 32, "b" * 32] and [e.index for e in exs] == [0, 1]
+    im_end, newline = tok.convert_tokens_to_ids("<|im_end|>"), tok("\n", add_special_tokens=False)["input_ids"]
     for e, rec in zip(exs, HAND_WRITTEN):
         sys_, user, ans = (m["content"] for m in rec["messages"])
         assert tok.decode(e.prompt_ids) == (f"<|im_start|>system\n{sys_}<|im_end|>\n<|im_start|>user\n{user}"
-                                            "<|im_end|>\n<|im_start|>assistant\n<think>\n\n</think>\n\n")
-        assert tok.decode(e.answer_ids) == ans + "<|im_end|>"
-        assert e.answer_ids[-1] == tok.convert_tokens_to_ids("<|im_end|>")
+                                            "<|im_end|>\n" + generation_prompt)
+        # the whole assistant turn is supervised: the answer, the stop token and the newline after it
+        assert tok.decode(e.answer_ids) == ans + "<|im_end|>\n"
+        assert list(e.answer_ids[-2:]) == [im_end] + newline
 
 
 def test_synthetic_files_load(tok):

@@ -2,7 +2,8 @@
 
 D1: ``torchrun --nproc_per_node 2`` vs one process on the same global batch (4 sequences, micro-batch
 1: accumulation 4 in one process, 2 per rank), 3 steps: parameters equal within 1e-6 for sft, gkd
-(the coins are a function of (seed, step, group), so both runs flip the same ones) and rl.
+(the coins are a function of (seed, step, group), so both runs flip the same ones) and rl, and for
+gkd and rl under ``train.loss_norm=sequence``.
 The teacher replicated (default) and FSDP-sharded (``model.teacher_fsdp``) give the same result.
 D2: the all-gathers of one rollout = one per FSDP unit, independent of the number of new tokens.
 This file is also the worker script that torchrun runs (``--worker OUT DATA TEACHER``).
@@ -21,6 +22,7 @@ from distill_helpers import fixture_data, sft_teacher, tiny_cfg  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 METHODS = ("sft", "gkd", "rl")
+SEQUENCE_METHODS = ("gkd", "rl")  # train.loss_norm=sequence, the paper's per-sequence average
 
 
 # AdamW's first update is lr * g / (|g| + eps): at g ~ 0 its slope is lr / eps. With eps = 1e-8 the
@@ -31,9 +33,9 @@ METHODS = ("sft", "gkd", "rl")
 D1_EPS = 1e-6
 
 
-def d1_cfg(method, data, out, teacher):
+def d1_cfg(method, data, out, teacher, **train):
     return tiny_cfg(method, data, out, model="tiny-student", teacher=None if method == "sft" else teacher, steps=3,
-                    micro_batch_size=1, lr=5e-4, eps=D1_EPS)
+                    micro_batch_size=1, lr=5e-4, eps=D1_EPS, **train)
 
 
 def count_rollout_all_gathers(max_new_tokens: int) -> tuple[int, int]:
@@ -77,6 +79,8 @@ def worker(out, data, teacher):
 
     for method in METHODS:
         train(d1_cfg(method, data, os.path.join(out, method), teacher))
+    for method in SEQUENCE_METHODS:
+        train(d1_cfg(method, data, os.path.join(out, f"{method}_sequence"), teacher, loss_norm="sequence"))
     cfg = d1_cfg("gkd", data, os.path.join(out, "gkd_sharded_teacher"), teacher)
     train(dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, teacher_fsdp=True)))
     counts = {n: count_rollout_all_gathers(n) for n in (4, 16)}
@@ -102,9 +106,13 @@ def test_two_ranks_equal_one_process_and_one_gather_per_unit():
     for method in METHODS:  # the one-process runs, while the ranks work
         out1 = tempfile.mkdtemp(prefix=f"dd_d1_1_{method}_")
         single[method] = (train(d1_cfg(method, data, out1, teacher)), out1)
-    log, _ = proc.communicate(timeout=300)
+    for method in SEQUENCE_METHODS:
+        out1 = tempfile.mkdtemp(prefix=f"dd_d1_1_{method}_sequence_")
+        single[f"{method}_sequence"] = (train(d1_cfg(method, data, out1, teacher, loss_norm="sequence")), out1)
+    log, _ = proc.communicate(timeout=400)
     assert proc.returncode == 0, log[-4000:]
-    for method, run2 in [(m, m) for m in METHODS] + [("gkd", "gkd_sharded_teacher")]:
+    runs = [(m, m) for m in METHODS] + [(f"{m}_sequence", f"{m}_sequence") for m in SEQUENCE_METHODS]
+    for method, run2 in runs + [("gkd", "gkd_sharded_teacher")]:
         hist, out1 = single[method]
         a = load_file(os.path.join(out1, "step_3", "model.safetensors"))
         b = load_file(os.path.join(out2, run2, "step_3", "model.safetensors"))

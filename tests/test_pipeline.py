@@ -40,8 +40,20 @@ def test_smoke_recipe_runs_every_stage_and_reports_every_row(smoke_run):
     assert set(on_disk["stage_seconds"]) >= set(STAGES[:-1])
     tok_stage = json.loads((out / "stages" / "tokenizer.json").read_text())
     assert tok_stage["numbers"] == RECIPES["mini"].tokenizer_numbers  # smoke cuts numbers as the miniature does
+    assert tok_stage["chat_template"] == "qwen3_nothink"
     md = (out / "report.md").read_text()
-    assert "numbers cut as `decimal`" in md
+    assert "numbers cut as `decimal`" in md and "Chat template `qwen3_nothink`" in md
+    # the teacher's template travels into every student checkpoint; config.json carries the stop ids
+    from distill.chat import template_kind
+    from distill.tokenizer import load_tokenizer
+
+    teacher_template = load_tokenizer(out / "teacher" / "epoch_1").chat_template
+    for name in ("teacher", "student_init", "gkd", "rl", "sft_student"):
+        tok = load_tokenizer(next(p for p in (out / name).iterdir() if p.name.startswith(("epoch_", "step_"))))
+        assert template_kind(tok) == "qwen3_nothink" and tok.chat_template == teacher_template, name
+    config = json.loads((out / "gkd" / "epoch_1" / "config.json").read_text())
+    assert config["eos_token_id"] == tok.convert_tokens_to_ids("<|im_end|>")
+    assert (out / "gkd" / "epoch_1" / "generation_config.json").is_file()
     for title in ("Teacher", "GKD student", "RL student", "SFT student", "Student before distillation",
                   "Constant velocity"):
         assert f"| {title} |" in md
@@ -109,7 +121,9 @@ def test_eval_generate_and_score_cli_on_a_trained_checkpoint(smoke_run, tmp_path
                                 "--limit", "5"])
     assert metrics["n_frames"] == 5 and metrics["split"] == "val"
     answers = [json.loads(line) for line in (tmp_path / "g" / "answers.jsonl").read_text().splitlines()]
-    assert len(answers) == 5 and all(a["prompt"].endswith("<think>\n\n</think>\n\n") for a in answers)
+    # rendered with the checkpoint's saved template, the miniature's qwen3_nothink (no think block)
+    assert len(answers) == 5 and all(a["prompt"].endswith("<|im_end|>\n<|im_start|>assistant\n") for a in answers)
+    assert not any("<think>" in a["prompt"] for a in answers)
     with open(tmp_path / "g" / "pred.pkl", "rb") as f:
         assert set(pickle.load(f)) <= {a["token"] for a in answers}
     # the batch size does not change greedy answers (the sampler is batch invariant)

@@ -52,18 +52,26 @@ def test_special_tokens_and_ids(saved):
     assert tok.eos_token == "<|im_end|>" and tok.pad_token == "<|endoftext|>"
 
 
-def test_qwen3_nothink_chat_template(saved):
-    tok = load_tokenizer(saved)
+def test_chat_templates(saved):
     msgs = [{"role": "system", "content": "S"}, {"role": "user", "content": "U"}, {"role": "assistant", "content": "A"}]
+    head = "<|im_start|>system\nS<|im_end|>\n<|im_start|>user\nU<|im_end|>\n<|im_start|>assistant\n"
+    # the default, the paper's qwen3_nothink: plain ChatML, no think block anywhere
+    tok = load_tokenizer(saved)
     full = tok.apply_chat_template(msgs, tokenize=False, enable_thinking=False)
     prompt = tok.apply_chat_template(msgs[:2], tokenize=False, add_generation_prompt=True, enable_thinking=False)
-    assert prompt == ("<|im_start|>system\nS<|im_end|>\n<|im_start|>user\nU<|im_end|>\n"
-                      "<|im_start|>assistant\n<think>\n\n</think>\n\n")
+    assert prompt == head and full == head + "A<|im_end|>\n"
+    # qwen3: the stock template with thinking disabled
+    tok = train_tokenizer(TEXTS, 400, chat_template="qwen3")
+    full = tok.apply_chat_template(msgs, tokenize=False, enable_thinking=False)
+    prompt = tok.apply_chat_template(msgs[:2], tokenize=False, add_generation_prompt=True, enable_thinking=False)
+    assert prompt == head + "<think>\n\n</think>\n\n"
     assert full == prompt + "A<|im_end|>\n"
     # a multi-turn chat renders the think block only on the final answer (as Qwen3 does)
     two = msgs + [{"role": "user", "content": "V"}, {"role": "assistant", "content": "B"}]
     text = tok.apply_chat_template(two, tokenize=False, enable_thinking=False)
     assert text.count("<think>") == 1 and "<|im_start|>assistant\nA<|im_end|>" in text
+    with pytest.raises(ValueError, match="chat_template must be one of"):
+        train_tokenizer(TEXTS, 400, chat_template="chatml")
 
 
 def test_errors(tmp_path, saved):

@@ -113,7 +113,7 @@ def test_checkpoint_loads_in_transformers_with_equal_logits():
         diff = (hf(ids).logits - ours(ids)).abs().max().item()
     assert diff < 1e-5, diff
     assert tok.apply_chat_template([{"role": "user", "content": "x"}], tokenize=False, add_generation_prompt=True) \
-        .endswith("<|im_start|>assistant\n<think>\n\n</think>\n\n")
+        == "<|im_start|>user\nx<|im_end|>\n<|im_start|>assistant\n"  # the tiny preset's qwen3_nothink
 
 
 def test_resume_equals_uninterrupted():
@@ -241,10 +241,11 @@ if __name__ == "__main__":
         raise SystemExit(__doc__)
 
 
-@pytest.mark.parametrize("completion_only", [True, False])
-def test_sft_loss_is_the_mean_over_the_supervised_tokens(completion_only):
+@pytest.mark.parametrize("completion_only,norm", [(True, "global"), (False, "global"), (True, "sequence")])
+def test_sft_loss_is_the_mean_over_the_supervised_tokens(completion_only, norm):
     """The first step's logged loss against a float64 reference from the starting weights: the
-    answer's tokens (completion_only_loss, the default) or every token after the first (False)."""
+    answer's tokens (completion_only_loss, the default) or every token after the first (False);
+    their mean over the batch (loss_norm=global) or each sequence's mean, averaged (sequence)."""
     from distill.data import load_examples
     from distill.model import CausalLM
     from distill.tokenizer import load_tokenizer
@@ -252,20 +253,22 @@ def test_sft_loss_is_the_mean_over_the_supervised_tokens(completion_only):
 
     start, data = sft_teacher(), fixture_data()
     out = tempfile.mkdtemp(prefix="dd_lm_")
-    cfg = tiny_cfg("sft", data, out, model=start, steps=1, completion_only_loss=completion_only)
+    cfg = tiny_cfg("sft", data, out, model=start, steps=1, completion_only_loss=completion_only, loss_norm=norm)
     cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, shuffle=False))
     logged = train(cfg)[0]["loss"]
 
     model = CausalLM.from_pretrained(start).double()
     tok = load_tokenizer(start)
     examples = load_examples(os.path.join(data, "train.json"), tok, max_prompt_tokens=2048, max_answer_tokens=512)
-    total, count = 0.0, 0
+    total, count, seq_means = 0.0, 0, []
     for ex in examples[:cfg.train.batch_size]:  # unshuffled: step 0 is the first batch
         nll = reference_nll(model, ex)
         first = len(ex.prompt_ids) - 1 if completion_only else 0  # position predicting the first supervised token
         total += float(nll[first:].sum())
         count += nll[first:].numel()
-    assert math.isclose(logged, total / count, rel_tol=1e-5), (logged, total / count)
+        seq_means.append(float(nll[first:].mean()))
+    expected = total / count if norm == "global" else sum(seq_means) / len(seq_means)
+    assert math.isclose(logged, expected, rel_tol=1e-5), (logged, expected)
 
 
 def test_completion_only_loss_false_is_an_sft_option(tmp_path):
