@@ -5,6 +5,10 @@
   python eval.py compare  --pred teacher=T.pkl --pred gkd=G.pkl --gt DIR/gt [--out rows.json]
   python eval.py generate --checkpoint CKPT --data DIR --split val --out DIR [--max-new-tokens 512]
   python eval.py figure   --data DIR (--token TOKEN | --auto turn) --pred NAME=PRED.pkl ... --out fig.png
+
+Every pickle (predictions, cached_nuscenes_info.pkl, the gt/ files) is read by a restricted unpickler
+that admits only numpy arrays and builtin containers: a pickle referring to anything else (a function,
+a class of some package) is refused, naming the file and the global, and nothing in it runs.
 """
 from __future__ import annotations
 
@@ -27,7 +31,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("score", help="score a prediction pickle (or a baseline) against eval_share ground truth")
     src = s.add_mutually_exclusive_group(required=True)
-    src.add_argument("--pred", help="pickle {token or token_trajectory: (6,2)}")
+    src.add_argument("--pred", help="prediction pickle {token or token_trajectory: (6,2) array; also (1,6,2), "
+                     "(12,), or (7,2) / (1,7,2) with t=0 first}; read with a restricted unpickler that admits "
+                     "only numpy arrays and builtin containers (anything else is refused and nothing in the "
+                     "file runs); a key matching no ground-truth frame, a frame under both spellings or an "
+                     "array of another shape is an error")
     src.add_argument("--baseline", choices=sorted(BASELINES))
     s.add_argument("--data", help="dataset folder (records for --baseline; DIR/gt when --gt is absent)")
     s.add_argument("--gt", help="eval_share gt/ folder")
@@ -37,7 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(handler="score")
 
     c = sub.add_parser("compare", help="score several prediction pickles on the same frames")
-    c.add_argument("--pred", action="append", required=True, metavar="NAME=PRED.pkl")
+    c.add_argument("--pred", action="append", required=True, metavar="NAME=PRED.pkl",
+                   help="prediction pickle (as for score: numpy arrays and builtin containers only)")
     c.add_argument("--data")
     c.add_argument("--gt")
     c.add_argument("--out")
@@ -61,7 +70,8 @@ def build_parser() -> argparse.ArgumentParser:
     which.add_argument("--token")
     which.add_argument("--auto", choices=FRAME_KINDS, help="pick a hard frame of this kind")
     f.add_argument("--split", default="val", help="split searched by --auto")
-    f.add_argument("--pred", action="append", default=[], metavar="NAME=PRED.pkl")
+    f.add_argument("--pred", action="append", default=[], metavar="NAME=PRED.pkl",
+                   help="prediction pickle (as for score: numpy arrays and builtin containers only)")
     f.add_argument("--out", required=True)
     f.set_defaults(handler="figure")
     return p

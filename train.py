@@ -25,6 +25,10 @@ def parse_args(argv=None):
     p.add_argument("--teacher", default=None, help="teacher checkpoint directory (gkd, rl)")
     p.add_argument("--out", default=None, help="run directory")
     p.add_argument("--resume", default=None, help="checkpoint (or run) directory to continue")
+    p.add_argument("--overwrite", action="store_true",
+                   help="start over in an --out that holds a run: its checkpoints and metrics are removed (logged)")
+    p.add_argument("--allow-data-change", action="store_true",
+                   help="--resume although the training file changed since the checkpoint was written")
     p.add_argument("--dry-run", action="store_true", help="print parameters, FSDP layout and memory; train nothing")
     p.add_argument("--world-size", type=int, default=8, help="GPUs the dry run plans for")
     args, overrides = p.parse_known_args(argv)
@@ -49,7 +53,7 @@ def main(argv=None):
         return dry_run(cfg, world_size=args.world_size)
     from distill.trainer import main_entry
 
-    return main_entry(cfg, resume=args.resume)
+    return main_entry(cfg, resume=args.resume, overwrite=args.overwrite, allow_data_change=args.allow_data_change)
 
 
 if __name__ == "__main__":

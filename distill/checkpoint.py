@@ -13,13 +13,17 @@ Layout of ``RUN/epoch_<k>/`` and ``RUN/step_<n>/``:
   * ``trainer_state.pt`` (if ``checkpoint.save_state``): step, epoch, optimizer (full, FQN-keyed),
     scheduler, RNG states (torch, CUDA, python, numpy) and the data position (= the global step:
     the batch plan of ``distill.batcher`` is a pure function of the step).
-The directory is written under a temporary name next to its destination and moved into place
-with ``os.replace``, so a killed run never leaves a half-written checkpoint under a final name.
+The directory is written under a temporary name next to its destination (``.NAME.tmp-*``) and
+moved into place with ``os.replace``, so a killed run never leaves a half-written checkpoint under a
+final name; an older checkpoint of the same name is first moved aside (``.NAME.old-*``), and put
+back by ``distill.run_dir`` if the process died before the new one was in place. Loading a resume
+state admits tensors and plain containers only (``torch.load(weights_only=True)``).
 """
 from __future__ import annotations
 
 import json
 import os
+import pickle
 import random
 import shutil
 import tempfile
@@ -27,6 +31,7 @@ import tempfile
 import numpy as np
 import torch
 
+from distill.checkpoint_io import disk_full, umask_mode
 from distill.config import RunConfig, from_dict, to_dict
 
 __all__ = ["save_checkpoint", "with_stop_ids", "generation_config", "read_generation_config", "write_run_config",
@@ -84,33 +89,55 @@ def read_generation_config(model_dir: str | os.PathLike) -> dict | None:
 
 
 def rng_state() -> dict:
-    return {"torch": torch.get_rng_state(), "python": random.getstate(), "numpy": np.random.get_state(),
+    """Every RNG's state in tensors and plain containers (what ``torch.load(weights_only=True)`` reads)."""
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    return {"torch": torch.get_rng_state(), "python": random.getstate(),
+            "numpy": {"kind": str(kind), "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
+                      "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
             "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None}
 
 
 def set_rng_state(state: dict) -> None:
     torch.set_rng_state(state["torch"])
     random.setstate(state["python"])
-    np.random.set_state(state["numpy"])
+    n = state["numpy"]
+    np.random.set_state((n["kind"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"],
+                         n["cached_gaussian"]))
     if state.get("cuda") is not None and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
 def atomic_write_text(path: str, text: str) -> None:
-    """Write ``text`` to a temp file beside ``path``, then os.replace it into place."""
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), prefix="." + os.path.basename(path))
+    """Write ``text`` to a temp file beside ``path``, then os.replace it into place (mode per umask)."""
+    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), prefix="." + os.path.basename(path) + ".tmp-")
     try:
         with os.fdopen(fd, "w") as f:
             f.write(text)
+        os.chmod(tmp, umask_mode(directory=False))
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         if os.path.exists(tmp):
             os.remove(tmp)
-        raise
+        err = disk_full(e, path)
+        if err is e:
+            raise
+        raise err from None
 
 
 def write_run_config(path: str, cfg: RunConfig) -> None:
     atomic_write_text(path, json.dumps(to_dict(cfg), indent=2) + "\n")
+
+
+FAULT_ENV = "DRIVE_DISTILL_FAULT"
+
+
+def _fault_point(path: str, point: str) -> None:
+    """Fault injection for the tests: with ``DRIVE_DISTILL_FAULT=<checkpoint name>:<point>`` the
+    process dies (as ``kill -9`` would) at that point of writing that checkpoint. Points: ``weights``
+    (weights written, the rest not), ``state`` (all files written, not yet moved into place), ``swap``
+    (an older checkpoint of the same name moved aside, the new one not yet in place)."""
+    if os.environ.get(FAULT_ENV) == f"{os.path.basename(path)}:{point}":
+        os._exit(137)
 
 
 def save_checkpoint(path: str | os.PathLike, *, model_state: dict, model_config, tokenizer,
@@ -137,9 +164,11 @@ def save_checkpoint(path: str | os.PathLike, *, model_state: dict, model_config,
     os.makedirs(parent, exist_ok=True)
     tmp = tempfile.mkdtemp(dir=parent, prefix="." + os.path.basename(path) + ".tmp-")
     try:
+        os.chmod(tmp, umask_mode(directory=True))  # mkdtemp makes it owner-only
         dtype = str(next(iter(model_state.values())).dtype).replace("torch.", "")
         config = dataclasses.replace(with_stop_ids(model_config, tokenizer), torch_dtype=dtype)
         save_hf_checkpoint(tmp, config.to_hf_dict(), model_state)
+        _fault_point(path, "weights")
         save_tokenizer(tokenizer, tmp)
         gen = generation_config(tokenizer, None if run_config is None else run_config.sampling, base_generation)
         atomic_write_text(os.path.join(tmp, GENERATION_CONFIG_FILE), json.dumps(gen, indent=2) + "\n")
@@ -147,16 +176,21 @@ def save_checkpoint(path: str | os.PathLike, *, model_state: dict, model_config,
             write_run_config(os.path.join(tmp, RUN_CONFIG_FILE), run_config)
         if trainer_state is not None:
             torch.save(trainer_state, os.path.join(tmp, STATE_FILE))
+        _fault_point(path, "state")
         if os.path.exists(path):  # replacing an older checkpoint of the same name
             old = tempfile.mkdtemp(dir=parent, prefix="." + os.path.basename(path) + ".old-")
             os.replace(path, os.path.join(old, "x"))
+            _fault_point(path, "swap")
             os.replace(tmp, path)
             shutil.rmtree(old, ignore_errors=True)
         else:
             os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        err = disk_full(e, path)
+        if err is e:
+            raise
+        raise err from None
 
 
 def load_run_config(path: str | os.PathLike) -> RunConfig:
@@ -170,11 +204,27 @@ def load_run_config(path: str | os.PathLike) -> RunConfig:
             raise ValueError(f"{fn} is not valid JSON: {e}") from None
 
 
+def _load_state(fn: str) -> dict:
+    """``torch.load`` with ``weights_only=True``: tensors and plain containers only, so a state file
+    placed in a run folder cannot run code when it is read."""
+    try:
+        state = torch.load(fn, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        raise ValueError(f"{fn}: refused to load: it holds objects other than tensors and plain containers "
+                         f"(a resume state this project did not write, or one from an older version): "
+                         f"{str(e).splitlines()[0]}") from None
+    except (RuntimeError, EOFError, OSError) as e:
+        raise ValueError(f"{fn} is not a readable resume state (truncated or corrupt?): {e}") from None
+    if not isinstance(state, dict):
+        raise ValueError(f"{fn}: a resume state must be a dict, got {type(state).__name__}")
+    return state
+
+
 def load_trainer_state(path: str | os.PathLike) -> dict:
     fn = os.path.join(os.fspath(path), STATE_FILE)
     if not os.path.isfile(fn):
         raise FileNotFoundError(f"{path} has no {STATE_FILE} (written with checkpoint.save_state=false?)")
-    state = torch.load(fn, map_location="cpu", weights_only=False)
+    state = _load_state(fn)
     for key in ("step", "optimizer", "scheduler", "rng"):
         if key not in state:
             raise ValueError(f"{fn} lacks the field {key!r}")
@@ -190,7 +240,7 @@ def latest_checkpoint(run_dir: str | os.PathLike) -> str | None:
     for name in os.listdir(run_dir):
         p = os.path.join(run_dir, name)
         if (name.startswith("epoch_") or name.startswith("step_")) and os.path.isfile(os.path.join(p, STATE_FILE)):
-            step = torch.load(os.path.join(p, STATE_FILE), map_location="cpu", weights_only=False)["step"]
+            step = _load_state(os.path.join(p, STATE_FILE))["step"]
             if step > best_step:
                 best, best_step = p, step
     return best

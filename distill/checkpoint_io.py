@@ -12,6 +12,7 @@ Our module names differ from HF's only by the ``model.`` prefix on everything ex
 """
 from __future__ import annotations
 
+import errno
 import json
 import os
 import tempfile
@@ -21,7 +22,8 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import save_file
 
-__all__ = ["load_hf_checkpoint", "save_hf_checkpoint", "check_state_dict", "hf_name", "our_name"]
+__all__ = ["load_hf_checkpoint", "save_hf_checkpoint", "check_state_dict", "hf_name", "our_name", "umask_mode",
+           "disk_full"]
 
 _INDEX = "model.safetensors.index.json"
 _SINGLE = "model.safetensors"
@@ -63,11 +65,17 @@ def load_hf_checkpoint(path: str | os.PathLike):
         raise FileNotFoundError(f"no {_SINGLE} or {_INDEX} in {path} (only safetensors checkpoints are supported)")
     state: dict[str, torch.Tensor] = {}
     for fn in files:
-        with safe_open(fn, framework="pt") as f:
-            for key in f.keys():
-                if key in state:
-                    raise ValueError(f"tensor {key!r} appears in more than one shard ({fn})")
-                state[our_name(key)] = f.get_tensor(key)
+        try:
+            with safe_open(fn, framework="pt") as f:
+                for key in f.keys():
+                    if key in state:
+                        raise ValueError(f"tensor {key!r} appears in more than one shard ({fn})")
+                    state[our_name(key)] = f.get_tensor(key)
+        except ValueError:
+            raise
+        except Exception as e:  # safetensors raises its own error types for a truncated or corrupt file
+            raise ValueError(f"{fn} is not a readable safetensors file (truncated or corrupt?): "
+                             f"{type(e).__name__}: {e}") from None
     return config, state
 
 
@@ -92,17 +100,38 @@ def check_state_dict(state: dict[str, torch.Tensor], expected: dict[str, torch.S
                              f"expected {tuple(shape)}")
 
 
+def umask_mode(directory: bool) -> int:
+    """The mode a plain ``open`` / ``mkdir`` would give under the process's umask (temp files and
+    directories are created owner-only; what is moved into place gets this mode)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return (0o777 if directory else 0o666) & ~mask
+
+
+def disk_full(e: BaseException, path: str) -> BaseException:
+    """An ``OSError`` of a full disk (ENOSPC / EDQUOT) restated to name what was being written;
+    any other exception unchanged."""
+    if isinstance(e, OSError) and e.errno in (errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC)):
+        return OSError(e.errno, f"no space left on the device while writing {path}; nothing there was replaced "
+                                "(what was written before is intact); free space and run again")
+    return e
+
+
 def _atomic_write(path: str, write) -> None:
     d = os.path.dirname(path) or "."
     fd, tmp = tempfile.mkstemp(dir=d, prefix="." + os.path.basename(path) + ".", suffix=".tmp")
     os.close(fd)
     try:
         write(tmp)
+        os.chmod(tmp, umask_mode(directory=False))
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         if os.path.exists(tmp):
             os.remove(tmp)
-        raise
+        err = disk_full(e, path)
+        if err is e:
+            raise
+        raise err from None
 
 
 def save_hf_checkpoint(path: str | os.PathLike, config_dict: dict[str, Any],

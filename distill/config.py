@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -41,6 +42,8 @@ def _check_choice(section: str, name: str, value: Any, choices: tuple) -> None:
 def _check_positive(section: str, name: str, value: Any, allow_zero: bool = False) -> None:
     if value is None:
         return
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ValueError(f"{section}.{name} must be a finite number, got {value!r}")
     if (value < 0) if allow_zero else (value <= 0):
         raise ValueError(f"{section}.{name} must be {'>= 0' if allow_zero else '> 0'}, got {value!r}")
 
@@ -116,12 +119,14 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         _check_positive("train", "lr", self.lr)
+        _check_positive("train", "eps", self.eps)
+        _check_positive("train", "weight_decay", self.weight_decay, allow_zero=True)
         _check_positive("train", "warmup_steps", self.warmup_steps, allow_zero=True)
         for name in ("epochs", "max_steps", "batch_size", "micro_batch_size", "chunk_size", "grad_clip"):
             _check_positive("train", name, getattr(self, name))
         _check_choice("train", "loss_norm", self.loss_norm, ("global", "sequence", "legacy"))
-        if len(self.betas) != 2:
-            raise ValueError(f"train.betas must have two values, got {self.betas!r}")
+        if len(self.betas) != 2 or not all(math.isfinite(b) and 0.0 <= b < 1.0 for b in self.betas):
+            raise ValueError(f"train.betas must be two numbers in [0, 1), got {self.betas!r}")
 
     def layout(self, world_size: int) -> tuple[int, int]:
         """(per-rank micro-batch, accumulation steps) for ``world_size`` ranks."""

@@ -31,7 +31,11 @@ import torch
 
 from planning_eval import DataFormatError, load_messages
 
-__all__ = ["Example", "read_messages", "render", "load_examples", "collate"]
+__all__ = ["Example", "read_messages", "render", "load_examples", "collate", "ROLES", "CONTROL_TOKENS"]
+
+ROLES = ("system", "user", "assistant")
+# written by the chat template; inside a message's text they would forge turn boundaries
+CONTROL_TOKENS = ("<|im_start|>", "<|im_end|>", "<|endoftext|>")
 
 
 @dataclass(frozen=True)
@@ -45,8 +49,9 @@ class Example:
 
 def read_messages(path: str | os.PathLike) -> list[dict]:
     """``planning_eval.load_messages`` plus the training checks: at least two messages with the
-    assistant's answer last; a missing "token" becomes the record's index in the file. Raises
-    ValueError (``DataFormatError``) naming the file and line or record."""
+    assistant's answer last, roles among ``ROLES``, a non-empty answer, no chat control token in any
+    text; a missing "token" becomes the record's index in the file. Raises ValueError
+    (``DataFormatError``) naming the file and line or record."""
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"data file not found: {path}")
@@ -55,10 +60,19 @@ def read_messages(path: str | os.PathLike) -> list[dict]:
         raise DataFormatError(f"{path}: no examples")
     for i, rec in enumerate(records):
         msgs = rec["messages"]
+        named = f"{path}: record {i}" + (f" (token {rec['token']})" if rec["token"] is not None else "")
         if len(msgs) < 2 or msgs[-1]["role"] != "assistant":
-            named = f" (token {rec['token']})" if rec["token"] is not None else ""
-            raise DataFormatError(f"{path}: record {i}{named}: field 'messages' must hold the prompt messages "
-                                  "followed by the assistant answer")
+            raise DataFormatError(f"{named}: field 'messages' must hold the prompt messages followed by the "
+                                  "assistant answer")
+        for j, m in enumerate(msgs):
+            if m["role"] not in ROLES:
+                raise DataFormatError(f"{named}: message {j} has role {m['role']!r}; expected one of {list(ROLES)}")
+            found = [t for t in CONTROL_TOKENS if t in m["content"]]
+            if found:
+                raise DataFormatError(f"{named}: message {j} ({m['role']}) contains the chat control token "
+                                      f"{found[0]} in its text; the template writes those, a message may not")
+        if not msgs[-1]["content"].strip():
+            raise DataFormatError(f"{named}: the assistant answer is empty")
         if rec["token"] is None:
             rec["token"] = str(i)
     return records

@@ -75,8 +75,9 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, data_dir: str | os.PathLi
     """Generate, parse and score one checkpoint on ``DATA/<split>.json``; returns the metrics dict
     (with ``"checkpoint"``, ``"split"`` and ``"generate_seconds"`` added)."""
     data_dir, out_dir = Path(data_dir), Path(out_dir)
-    if limit is not None and limit < 1:
-        raise ValueError(f"limit must be >= 1, got {limit}")
+    for name, value in (("limit", limit), ("batch_size", batch_size), ("max_new_tokens", max_new_tokens)):
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+            raise ValueError(f"{name} (--{name.replace('_', '-')}) must be an integer >= 1, got {value!r}")
     records = planning_eval.load_messages(data_dir / f"{split}.json")
     if limit is not None:
         records = records[:limit]

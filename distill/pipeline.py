@@ -1,8 +1,10 @@
 """The main job end to end: the seed paper in miniature, from synthetic scenes to its Table 1.
 
 ``python -m distill.pipeline --recipe mini --out runs/mini`` (the README's ``make mini``) runs, in
-order, each stage once (a second invocation reuses every finished stage; a killed training stage
-resumes from its latest checkpoint):
+order, each stage once (a second invocation reuses every finished stage that ran with the same values
+of the recipe fields it depends on, ``STAGE_FIELDS``, and refuses a folder whose stages disagree; a
+killed training stage resumes from its latest checkpoint, and its reported time is the sum of its
+attempts):
 
   1. ``data``: synthetic GPT-Driver scenes (``planning_eval.synthetic``): train / val / test.
   2. ``tokenizer``: a Qwen-style byte-level BPE trained on the training split (``distill.tokenizer``),
@@ -48,7 +50,7 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["Recipe", "RECIPES", "STAGES", "run_pipeline", "main", "ROW_NAMES"]
+__all__ = ["Recipe", "RECIPES", "STAGES", "STAGE_FIELDS", "run_pipeline", "main", "ROW_NAMES"]
 
 ROW_NAMES = ("teacher", "gkd", "rl", "sft_student", "student_init", "constant_velocity")
 
@@ -107,19 +109,84 @@ def _write_json(path: Path, obj) -> None:
     write_json(path, obj, indent=1)
 
 
-def _stage(out: Path, name: str, fn, log) -> dict:
-    """Run ``fn`` once: its result is stored in ``out/stages/<name>.json`` with its wall time."""
+# The recipe fields each stage's result depends on: a finished stage is reused only by a recipe that
+# agrees on them (another recipe's folder, or a changed setting, is an error naming the fields).
+_DATA = ("num_train", "num_val", "num_test", "data_seed", "max_objects")
+_INIT = _DATA + ("tokenizer_vocab", "tokenizer_numbers", "chat_template", "teacher_model", "student_model")
+_TRAINING = ("batch_size", "micro_batch_size", "seed", "max_new_tokens")
+_EVAL = ("max_new_tokens", "eval_batch_size", "val_limit")
+_TEACHER = _INIT + _TRAINING + ("teacher_group_by_length", "teacher_epochs", "teacher_lr")
+_STUDENT_INIT = _INIT + _TRAINING + ("student_init_steps", "student_init_lr")
+_SFT_STUDENT = _STUDENT_INIT + ("student_epochs", "student_lr", "student_train_examples")
+_DISTILLED = _TEACHER + _EVAL + _SFT_STUDENT + ("distill_loss_norm",)
+STAGE_FIELDS = {
+    "data": _DATA, "tokenizer": _DATA + ("tokenizer_vocab", "tokenizer_numbers", "chat_template"), "init": _INIT,
+    "teacher": _TEACHER, "teacher_sweep": _TEACHER + _EVAL, "student_init": _STUDENT_INIT,
+    "gkd": _DISTILLED, "gkd_sweep": _DISTILLED, "rl": _DISTILLED, "rl_sweep": _DISTILLED,
+    "sft_student": _SFT_STUDENT, "sft_student_sweep": _SFT_STUDENT + _EVAL,
+}
+HEARTBEAT_SECONDS = 5.0  # how often a running stage records its time so far (a killed attempt still counts)
+
+
+def _recipe_fields(recipe: Recipe, stage: str) -> dict:
+    names = STAGE_FIELDS.get(stage) or tuple(f.name for f in dataclasses.fields(recipe) if f.name != "name")
+    return json.loads(json.dumps({n: getattr(recipe, n) for n in dict.fromkeys(names)}))
+
+
+def _check_reuse(marker: Path, result: dict, recipe: Recipe, stage: str) -> None:
+    """A finished stage is reused only when it ran with this recipe's values of its fields."""
+    if "fields" not in result:
+        raise ValueError(f"{marker}: this stage was written by an older version of the pipeline, which did not record "
+                         f"its recipe; run recipe {recipe.name!r} in another --out")
+    now = _recipe_fields(recipe, stage)
+    differ = {k: (result["fields"].get(k), v) for k, v in now.items() if result["fields"].get(k) != v}
+    if differ:
+        shown = ", ".join(f"{k}: {a!r} there, {b!r} now" for k, (a, b) in list(differ.items())[:6])
+        raise ValueError(f"{marker}: stage {stage!r} in this folder ran with recipe {result.get('recipe')!r}, whose "
+                         f"settings differ from those of recipe {recipe.name!r} ({shown}); use another --out for it")
+
+
+def _stage(out: Path, name: str, fn, log, recipe: Recipe) -> dict:
+    """Run ``fn`` once: its result is stored in ``out/stages/<name>.json`` with the recipe fields it
+    ran with (``STAGE_FIELDS``) and its wall time, summed over attempts: a running stage records its
+    time so far in ``<name>.attempt.json`` every few seconds, which the next attempt adds to."""
+    import threading
+
     marker = out / "stages" / f"{name}.json"
     if marker.is_file():
         with open(marker) as f:
             result = json.load(f)
+        _check_reuse(marker, result, recipe, name)
         log(f"[{name}] done before ({result['seconds']:.0f} s), reused")
         return result
-    log(f"[{name}] ...")
+    attempt = out / "stages" / f"{name}.attempt.json"
+    before, attempts = 0.0, 1
+    if attempt.is_file():
+        with open(attempt) as f:
+            earlier = json.load(f)
+        before, attempts = earlier["seconds"], earlier["attempts"] + 1
+        log(f"[{name}] attempt {attempts} (earlier attempts: {before:.0f} s) ...")
+    else:
+        log(f"[{name}] ...")
     t0 = time.perf_counter()
-    result = dict(fn() or {})
-    result["seconds"] = time.perf_counter() - t0
+    done = threading.Event()
+
+    def heartbeat():
+        while not done.wait(HEARTBEAT_SECONDS):
+            _write_json(attempt, {"seconds": before + time.perf_counter() - t0, "attempts": attempts})
+
+    _write_json(attempt, {"seconds": before, "attempts": attempts})
+    beat = threading.Thread(target=heartbeat, daemon=True)
+    beat.start()
+    try:
+        result = dict(fn() or {})
+    finally:
+        done.set()
+        beat.join()
+    result.update(seconds=before + time.perf_counter() - t0, attempts=attempts, recipe=recipe.name,
+                  fields=_recipe_fields(recipe, name))
     _write_json(marker, result)
+    attempt.unlink()
     log(f"[{name}] finished in {result['seconds']:.0f} s")
     return result
 
@@ -159,7 +226,8 @@ def _train(cfg) -> None:
     from distill.trainer import train
 
     resume = cfg.out if latest_checkpoint(cfg.out) else None
-    train(cfg, resume=resume)
+    # an unfinished stage without a checkpoint left nothing worth keeping: start it over (logged)
+    train(cfg, resume=resume, overwrite=resume is None)
 
 
 def _sweep(recipe: Recipe, out: Path, data: Path, name: str, run_dir: Path, log) -> dict:
@@ -238,7 +306,7 @@ def _run(recipe: Recipe, out: Path, log, stop_after: str | None) -> dict:
     stages: dict[str, dict] = {}
 
     def stage(name, fn):
-        stages[name] = _stage(out, name, fn, log)
+        stages[name] = _stage(out, name, fn, log, recipe)
         if name == stop_after:
             raise _StopAfter(stages)
         return stages[name]

@@ -15,7 +15,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import pickle
 from pathlib import Path
 
 __all__ = ["write_report", "findings"]
@@ -91,6 +90,7 @@ def _figures(out: Path, sweeps: dict) -> tuple[list[str], str | None]:
         return [], "matplotlib is not installed (pip install -e '.[plot]'): figures skipped"
     from planning_eval import load_info, load_messages
     from planning_eval.figures import pick_frame, plot_frame
+    from planning_eval.loaders import load_predictions
 
     made = []
     # 1. qualitative: a hard turn of the test split, every model's plan
@@ -100,8 +100,7 @@ def _figures(out: Path, sweeps: dict) -> tuple[list[str], str | None]:
     for name in ("teacher", "gkd", "rl", "sft_student"):
         path = out / "eval" / "test" / name / "pred.pkl"
         if path.is_file():
-            with open(path, "rb") as f:
-                preds[_TITLES[name]] = pickle.load(f)
+            preds[_TITLES[name]] = load_predictions(path)  # the restricted unpickler
     usable = {k: v for k, v in preds.items() if v}
     try:
         token = pick_frame(records, "turn", tokens=tokens, predictions=usable)

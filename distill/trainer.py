@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import time
 
@@ -51,10 +52,11 @@ from distill.checkpoint import (STATE_FILE, atomic_write_text, latest_checkpoint
 from distill.config import RunConfig, config_diff, format_config
 from distill.data import collate, load_examples
 from distill.model import CausalLM
+from distill.run_dir import check_data_fingerprint, data_fingerprint, kept_metrics_lines, prepare_run_dir
 from distill.run_setup import build_student, compute_dtype, load_teacher, resolve_tokenizer
 from distill.tokenizer import eos_token_ids, load_tokenizer, pad_token_id, save_tokenizer
 
-__all__ = ["train", "linear_schedule", "token_logprobs"]
+__all__ = ["train", "linear_schedule", "token_logprobs", "NonFiniteError"]
 
 
 def linear_schedule(step: int, total: int, warmup: int) -> float:
@@ -73,6 +75,21 @@ def token_logprobs(hidden, weight, tokens, temperature: float = 1.0, chunk: int 
         z = (hidden[i:i + chunk] @ weight.T).float() / temperature  # (C, V)
         out.append(z.gather(-1, tokens[i:i + chunk, None]).squeeze(-1) - torch.logsumexp(z, -1))
     return torch.cat(out) if out else hidden.new_zeros(0, dtype=torch.float32)
+
+
+class NonFiniteError(RuntimeError):
+    """A training step produced a loss or gradient norm that is not finite; the run stopped before
+    its optimizer step, so nothing of that step was applied or saved."""
+
+
+def check_finite(step: int, phase: str, name: str, value: float, out: str, last_saved: str | None) -> None:
+    """Raise ``NonFiniteError`` naming the step, the phase and the value when ``value`` is NaN or inf."""
+    if math.isfinite(value):
+        return
+    where = (f"the last checkpoint {last_saved} is intact: resume with --resume {out} (after lowering "
+             "train.lr, say)" if last_saved else "no checkpoint of this run was written")
+    raise NonFiniteError(f"step {step} ({phase}): {name} is {value}; the run stops without applying or saving this "
+                         f"step; {where}")
 
 
 def _inference_copy(model: CausalLM, device, dtype) -> CausalLM:
@@ -98,8 +115,13 @@ def _log(msg: str, d, bar) -> None:
             bar.write(msg)
 
 
-def train(cfg: RunConfig, *, resume: str | None = None) -> list[dict]:
-    """Run training; returns the per-step metrics (on every rank, reduced over ranks)."""
+def train(cfg: RunConfig, *, resume: str | None = None, overwrite: bool = False,
+          allow_data_change: bool = False) -> list[dict]:
+    """Run training; returns the per-step metrics (on every rank, reduced over ranks).
+
+    ``resume``: a checkpoint, or a run directory (its latest checkpoint). ``overwrite``: start over
+    in an ``out`` that holds a run, removing its checkpoints and metrics (logged; distill.run_dir).
+    ``allow_data_change``: resume although the training file's fingerprint changed."""
     from tqdm import tqdm
 
     cfg.validate_for_training()
@@ -115,8 +137,12 @@ def train(cfg: RunConfig, *, resume: str | None = None) -> list[dict]:
         if diff:
             raise ValueError(f"--resume {ckpt} was written by another config (fields {diff} differ)")
 
-    # ---- setup: tokenizer, models, data, optimizer -------------------------------------------
-    os.makedirs(cfg.out, exist_ok=True)
+    # ---- setup: run directory, tokenizer, models, data, optimizer ------------------------------
+    log = print if d.is_main else (lambda *_: None)
+    if d.is_main:
+        prepare_run_dir(cfg.out, resume=ckpt is not None, overwrite=overwrite, log=log)
+    if d.enabled:
+        torch.distributed.barrier()
     source = ckpt or cfg.model.student
     if cfg.method == "sft" and not os.path.isdir(source):  # a BPE trained once, on rank 0
         tok_dir = os.path.join(cfg.out, "tokenizer")
@@ -126,7 +152,7 @@ def train(cfg: RunConfig, *, resume: str | None = None) -> list[dict]:
             torch.distributed.barrier()
         tokenizer = load_tokenizer(tok_dir)
     else:
-        tokenizer = resolve_tokenizer(cfg, source, log=print if d.is_main else lambda *_: None)
+        tokenizer = resolve_tokenizer(cfg, source, log=log)
     teacher = None
     if cfg.method in ("gkd", "rl"):
         teacher = load_teacher(cfg, d.device, dtype)
@@ -142,9 +168,10 @@ def train(cfg: RunConfig, *, resume: str | None = None) -> list[dict]:
     eos, pad = eos_token_ids(tokenizer), pad_token_id(tokenizer)
     base_generation = read_generation_config(source) if os.path.isdir(source) else None
 
-    examples = load_examples(os.path.join(cfg.data.path, cfg.data.train_file), tokenizer,
-                             max_prompt_tokens=cfg.data.max_prompt_tokens,
+    train_file = os.path.join(cfg.data.path, cfg.data.train_file)
+    examples = load_examples(train_file, tokenizer, max_prompt_tokens=cfg.data.max_prompt_tokens,
                              max_answer_tokens=cfg.data.max_answer_tokens, max_examples=cfg.data.max_examples)
+    fingerprint = data_fingerprint(train_file, len(examples))
     micro, accum = cfg.train.layout(d.world_size)
     batcher = Batcher(len(examples), batch_size=cfg.train.batch_size, group_size=cfg.train.micro_batch_size,
                       seed=cfg.seed, method=cfg.method, lmbda=cfg.gkd.lmbda, mixing=cfg.gkd.mixing,
@@ -158,6 +185,8 @@ def train(cfg: RunConfig, *, resume: str | None = None) -> list[dict]:
     start = 0
     if ckpt:
         state = load_trainer_state(ckpt)
+        check_data_fingerprint(state.get("data_fingerprint"), fingerprint, allow_change=allow_data_change,
+                               checkpoint=ckpt, log=log)
         dd.load_optim_state_dict(student, optim, state["optimizer"], d)
         sched.load_state_dict(state["scheduler"])
         set_rng_state(state["rng"])
@@ -168,14 +197,12 @@ def train(cfg: RunConfig, *, resume: str | None = None) -> list[dict]:
         print(f"resolved config (world size {d.world_size}, micro-batch {micro} x {accum} accumulation, "
               f"{dtype}, {total} steps):\n{format_config(cfg)}", flush=True)
         write_run_config(os.path.join(cfg.out, "run_config.json"), cfg)
-        kept = []
-        if ckpt and os.path.isfile(metrics_path):  # drop lines past the resumed step
-            with open(metrics_path) as f:
-                kept = [ln for ln in f if ln.strip() and json.loads(ln)["step"] <= start]
+        kept = kept_metrics_lines(metrics_path, start, log) if ckpt else []  # lines past the resumed step go
         atomic_write_text(metrics_path, "".join(kept))
     bar = tqdm(total=total, initial=start, disable=not (d.is_main and cfg.log.tqdm), desc=cfg.method,
                dynamic_ncols=True)
     history, t_run = [], time.perf_counter()
+    last_saved = ckpt
     samp = cfg.sampling
     for step in range(start, total):
         t0 = _sync(d.device)
@@ -296,9 +323,14 @@ def train(cfg: RunConfig, *, resume: str | None = None) -> list[dict]:
                                     device=d.device)
             t_student += _sync(d.device) - tt
 
-        # ---- optimizer step -----------------------------------------------------------------
+        # ---- optimizer step: only with a finite loss and gradient norm (the same on every rank) ---
+        acc = dd.all_reduce_sum(acc, d)
+        if d.enabled:
+            torch.distributed.all_reduce(gap_max, op=torch.distributed.ReduceOp.MAX)
+        check_finite(step + 1, "loss and backward", "loss", acc[0].item(), cfg.out, last_saved)
         to = _sync(d.device)
         grad_norm = dd.clip_grad_norm(list(student.parameters()), cfg.train.grad_clip, d)
+        check_finite(step + 1, "optimizer", "grad_norm", grad_norm, cfg.out, last_saved)
         lr = sched.get_last_lr()[0]
         optim.step()
         sched.step()
@@ -306,9 +338,6 @@ def train(cfg: RunConfig, *, resume: str | None = None) -> list[dict]:
         t_optim = _sync(d.device) - to
 
         # ---- logging and checkpoints --------------------------------------------------------
-        acc = dd.all_reduce_sum(acc, d)
-        if d.enabled:
-            torch.distributed.all_reduce(gap_max, op=torch.distributed.ReduceOp.MAX)
         t_step = _sync(d.device) - t0
         done = step + 1
         n = max(acc[3].item(), 1.0)
@@ -346,22 +375,24 @@ def train(cfg: RunConfig, *, resume: str | None = None) -> list[dict]:
             if d.is_main:
                 tstate = None if osd is None else {"step": done, "epoch": done / batcher.steps_per_epoch,
                                                    "optimizer": osd, "scheduler": sched.state_dict(),
-                                                   "rng": rng_state(), "world_size": d.world_size}
+                                                   "rng": rng_state(), "world_size": d.world_size,
+                                                   "data_fingerprint": fingerprint}
                 for name in names:
                     save_checkpoint(os.path.join(cfg.out, name), model_state=msd, model_config=student.config,
                                     tokenizer=tokenizer, run_config=cfg, trainer_state=tstate,
                                     base_generation=base_generation)
                     _log(f"saved {os.path.join(cfg.out, name)}", d, bar)
+            last_saved = os.path.join(cfg.out, names[-1])
             if d.enabled:
                 torch.distributed.barrier()
     bar.close()
     return history
 
 
-def main_entry(cfg: RunConfig, resume: str | None = None) -> list[dict]:
+def main_entry(cfg: RunConfig, resume: str | None = None, **options) -> list[dict]:
     """``train`` then tear the process group down (what train.py calls)."""
     try:
-        return train(cfg, resume=resume)
+        return train(cfg, resume=resume, **options)
     finally:
         dd.teardown()
 

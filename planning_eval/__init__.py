@@ -1,15 +1,18 @@
 """GPT-Driver planning format, data loaders, synthetic scenes and metrics (no torch, no side effects).
 
 Modules: ``prompt`` (byte-exact rendering), ``parser`` (answer -> (6,2)), ``loaders`` (real files,
-internal ground-truth layout), ``collision`` and ``metrics`` (scoring), ``synthetic`` (generator),
-``baselines`` (extrapolation), ``figures`` (matplotlib, lazily).
+every pickle through one restricted unpickler, internal ground-truth layout), ``collision`` and
+``metrics`` (scoring), ``synthetic`` (generator), ``baselines`` (extrapolation), ``figures``
+(matplotlib, lazily).
 """
 from .loaders import (
     DataFormatError,
     GroundTruth,
+    UnsafePickleError,
     load_ground_truth,
     load_info,
     load_messages,
+    load_pickle,
     load_predictions,
     load_split,
     write_predictions,
@@ -26,8 +29,8 @@ from .prompt import (
 )
 
 __all__ = [
-    "DataFormatError", "GroundTruth", "META_ACTIONS", "SYSTEM_MESSAGE", "load_ground_truth", "load_info",
-    "load_messages", "load_predictions", "load_split", "meta_action", "notable_objects", "parse_answers",
+    "DataFormatError", "GroundTruth", "META_ACTIONS", "SYSTEM_MESSAGE", "UnsafePickleError", "load_ground_truth",
+    "load_info", "load_messages", "load_pickle", "load_predictions", "load_split", "meta_action", "notable_objects", "parse_answers",
     "parse_trajectory", "parse_trajectory_lenient", "render_assistant_message", "render_messages",
     "render_user_message", "write_predictions",
 ]

@@ -3,6 +3,13 @@
 Each takes the parsed ``argparse.Namespace`` that ``eval.py`` builds (the argument names are
 listed in each function) and returns the metrics dict it wrote or printed. ``generate`` lives in
 ``distill.evaluate`` (it needs a model).
+
+Inputs are checked before anything is scored (``loaders`` and ``metrics`` docstrings): every pickle
+is read by the restricted unpickler (numpy arrays and builtin containers only; anything else is an
+``UnsafePickleError`` naming the file and the global); a prediction pickle with a wrongly shaped
+array, a frame under both spellings or a key matching no ground-truth frame, and a ground truth with
+a NaN, inf or bad shape, are ``DataFormatError``s naming the file and the first few keys. The JSON
+written with ``--out`` is strict (no NaN / inf; undefined values are null).
 """
 from __future__ import annotations
 
@@ -33,15 +40,17 @@ def _named_preds(items) -> list[tuple[str, str]]:
     return out
 
 
-def _predictions(args, tokens) -> tuple[str, dict]:
+def _predictions(args, tokens) -> tuple[str, dict, str]:
+    """(row name, predictions, source named in errors) of --baseline or --pred."""
     if args.baseline:
         if not args.data:
             raise ValueError("--baseline needs --data DIR (for cached_nuscenes_info.pkl)")
         records = load_info(Path(args.data) / "cached_nuscenes_info.pkl")
-        return args.baseline, baselines.predict(args.baseline, records, [t for t in tokens if t in records])
+        preds = baselines.predict(args.baseline, records, [t for t in tokens if t in records])
+        return args.baseline, preds, f"--baseline {args.baseline}"
     if not args.pred:
         raise ValueError("one of --pred PRED.pkl or --baseline NAME is required")
-    return Path(args.pred).stem, load_predictions(args.pred)
+    return Path(args.pred).stem, load_predictions(args.pred), str(args.pred)
 
 
 def _ground_truth(args):
@@ -60,8 +69,8 @@ def _ground_truth(args):
 def score_command(args) -> dict:
     """args: pred | baseline (+ data), gt or data, out, name, collision_method."""
     gt, box_source = _ground_truth(args)
-    name, preds = _predictions(args, gt.tokens)
-    metrics = score(preds, gt)
+    name, preds, source = _predictions(args, gt.tokens)
+    metrics = score(preds, gt, source=source)
     metrics["box_source"] = box_source
     metrics["name"] = args.name or name
     metrics["source"] = str(args.pred or f"baseline:{args.baseline}")
@@ -74,7 +83,7 @@ def score_command(args) -> dict:
 def compare_command(args) -> dict:
     """args: pred (list of NAME=PATH), gt or data, out, collision_method. Same frames for every row."""
     gt, _ = _ground_truth(args)
-    rows = {name: score(load_predictions(path), gt) for name, path in _named_preds(args.pred)}
+    rows = {name: score(load_predictions(path), gt, source=path) for name, path in _named_preds(args.pred)}
     if not rows:
         raise ValueError("--pred NAME=PATH is required at least once")
     if args.out:

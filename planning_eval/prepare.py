@@ -19,7 +19,9 @@ Checks. Fatal (``DataFormatError`` naming the file, token and field; ``FileNotFo
 missing input file): a malformed record (``loaders.validate_record``; every record of the info pickle is checked), a token
 of split.json missing from the info pickle, a split listing a token twice, a record the renderer
 cannot render (the undefined meta action), a val token missing from a ground-truth file or stored
-with a bad shape (``loaders.load_ground_truth``); ``OUT`` equal to ``DIR`` (``ValueError``: GPT-Driver's
+with a bad shape or a NaN / inf (``loaders.load_ground_truth``), a pickle that refers to anything but
+numpy arrays and builtin containers (``loaders.UnsafePickleError``: every pickle is read with the
+restricted ``loaders.load_pickle``, nothing in it runs); ``OUT`` equal to ``DIR`` (``ValueError``: GPT-Driver's
 own fine-tuning file is also called train.json). Reported, not fatal ("format problems"): a
 rendered answer the strict parser does not read back to the record's future within the printed
 rounding, a val frame whose ``gt_traj.pkl`` future differs from its record's by more than 1 mm or
@@ -50,10 +52,10 @@ import numpy as np
 
 from .loaders import (
     DataFormatError,
-    _load_pickle,
     boxes_from_record,
     load_ground_truth,
     load_messages,
+    load_pickle,
     load_split,
     validate_record,
     write_jsonl,
@@ -205,7 +207,7 @@ def prepare(gpt_driver_dir, out_dir, *, gt_dir=None, messages=None, copy: bool =
         raise ValueError(f"out_dir {out} is the GPT-Driver folder itself: its own train.json would be overwritten")
 
     # ---- records and split -------------------------------------------------------------------
-    info = _load_pickle(info_path)
+    info = load_pickle(info_path)
     if not isinstance(info, dict):
         raise DataFormatError(f"{info_path}: expected a dict token -> record, got {type(info).__name__}")
     records = {tok: validate_record(rec, token=tok, source=str(info_path)) for tok, rec in info.items()}

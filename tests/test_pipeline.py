@@ -77,6 +77,47 @@ def test_second_invocation_reuses_finished_stages(smoke_run):
     assert [r["l2_per_step"] for r in again["rows"]] == [r["l2_per_step"] for r in report["rows"]]
 
 
+@pytest.mark.slow
+def test_a_folder_of_another_recipe_is_refused(smoke_run):
+    """A stage is reused only by a recipe that agrees on the fields it depends on."""
+    import dataclasses
+
+    from distill.pipeline import RECIPES, run_pipeline
+
+    out, _, _ = smoke_run
+    other = dataclasses.replace(RECIPES["smoke"], name="mini", num_train=2000)
+    with pytest.raises(ValueError, match=r"stage 'data' in this folder ran with recipe 'smoke', whose settings differ "
+                                         r"from those of recipe 'mini' \(num_train: 32 there, 2000 now\)"):
+        run_pipeline(other, out, log=lambda s: None)
+    # another loss normalisation of the students: the teacher's stages still serve, the students' do not
+    seq = dataclasses.replace(RECIPES["smoke"], name="smoke-sequence", distill_loss_norm="sequence")
+    run_pipeline(seq, out, log=lambda s: None, stop_after="student_init")
+    with pytest.raises(ValueError, match=r"stage 'gkd' .*distill_loss_norm: 'global' there, 'sequence' now"):
+        run_pipeline(seq, out, log=lambda s: None)
+
+
+def test_stage_time_is_the_sum_of_its_attempts(tmp_path, monkeypatch):
+    import time
+
+    from distill import pipeline
+
+    monkeypatch.setattr(pipeline, "HEARTBEAT_SECONDS", 0.02)
+    recipe = pipeline.RECIPES["smoke"]
+
+    def killed():
+        time.sleep(0.3)
+        raise KeyboardInterrupt  # the first attempt dies; its time so far is on disk
+
+    with pytest.raises(KeyboardInterrupt):
+        pipeline._stage(tmp_path, "data", killed, lambda s: None, recipe)
+    first = json.loads((tmp_path / "stages" / "data.attempt.json").read_text())
+    assert first["attempts"] == 1 and first["seconds"] >= 0.25
+    result = pipeline._stage(tmp_path, "data", lambda: time.sleep(0.1) or {"ok": 1}, lambda s: None, recipe)
+    assert result["attempts"] == 2 and result["seconds"] >= 0.35 and result["ok"] == 1
+    assert result["recipe"] == "smoke" and result["fields"]["num_train"] == recipe.num_train
+    assert not (tmp_path / "stages" / "data.attempt.json").exists()
+
+
 def test_stop_after_and_unknown_stage(tmp_path):
     from distill.pipeline import RECIPES, run_pipeline
 

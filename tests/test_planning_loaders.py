@@ -116,7 +116,7 @@ def test_predictions_keys_and_shapes(tmp_path):
     for k in "abc":
         np.testing.assert_array_equal(out[k], six)
     pickle.dump({"x": np.zeros((5, 2))}, open(p, "wb"))
-    with pytest.raises(DataFormatError, match="pred.pkl: token x"):
+    with pytest.raises(DataFormatError, match=r"pred.pkl: wrong prediction shape for 1 key\(s\).*'x' \(shape \(5, 2\)\)"):
         load_predictions(p)
 
 
