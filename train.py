@@ -13,12 +13,18 @@ import sys
 
 
 def parse_args(argv=None):
-    from distill.config import METHODS, apply_overrides
+    from distill.config import METHODS, apply_overrides, describe
+    from distill.methods import METHODS as METHOD_TABLE
     from distill.presets import RUN_PRESETS, build_preset
 
+    if argv is not None and "--help-config" in argv or argv is None and "--help-config" in sys.argv[1:]:
+        print(describe())
+        raise SystemExit(0)
+
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                epilog="Any --section.field=value overrides a config field (see distill/config.py).")
-    p.add_argument("--method", required=True, help=f"one of {list(METHODS)}")
+                                epilog="Any --section.field=value overrides a config field; --help-config lists "
+                                       "them all with their defaults and meaning (distill/config.py).")
+    p.add_argument("--method", required=True, help="; ".join(f"{m.name}: {m.doc}" for m in METHOD_TABLE.values()))
     p.add_argument("--config", default="tiny", help=f"run preset: {list(RUN_PRESETS)}")
     p.add_argument("--data", default=None, help="directory with train.json (planning_eval.synthetic layout)")
     p.add_argument("--model", required=True, help="student: model preset name or HF model directory")

@@ -2,7 +2,7 @@
 micro-batch each row goes to, and each row's rollout seed. Everything is a pure function of
 (run seed, step), so ranks agree without communicating and a resumed run replays the same plan.
 
-Rules (method.md section 4):
+Rules (docs/method.md, "On-policy and ground-truth rows (lambda)"):
   1. Epoch ``e`` visits the examples in a permutation seeded by (seed, e) (or in file order when
      not shuffling); global batch ``k`` of the epoch is the slice [k*B, (k+1)*B); a trailing partial
      batch is dropped. ``steps_per_epoch = N // B``; the data position is just the global step.
@@ -12,7 +12,8 @@ Rules (method.md section 4):
      do not depend on the world size.
   3. Mixing ``fraction``: exactly round(lmbda * B) rows of every global batch are on-policy, chosen
      by a permutation seeded by (seed, step).
-  4. ``rl`` is always on-policy; ``sft`` never.
+  4. ``on_policy`` (the method's entry in distill/methods.py): ``"never"`` (sft), ``"always"`` (rl)
+     or ``"mixed"`` (gkd: rules 2-3).
   5. Ranks get contiguous, disjoint slices of B / world rows, split into micro-batches of the
      per-rank size (``TrainConfig.layout``).
   6. Each row's rollout seed is derived from (seed, step, example index), independent of ranks.
@@ -49,21 +50,23 @@ class Row:
 
 
 class Batcher:
-    """Deterministic plan of global batches. ``method`` in {sft, gkd, rl}."""
+    """Deterministic plan of global batches; ``on_policy`` in {never, mixed, always} (rule 4)."""
 
-    def __init__(self, num_examples: int, *, batch_size: int, group_size: int, seed: int, method: str,
+    def __init__(self, num_examples: int, *, batch_size: int, group_size: int, seed: int, on_policy: str,
                  lmbda: float = 0.5, mixing: str = "coin", shuffle: bool = True, world_size: int = 1,
                  rank: int = 0, micro_batch_size: int | None = None, lengths=None):
         if num_examples < batch_size:
             raise ValueError(f"only {num_examples} training examples, fewer than train.batch_size={batch_size}")
         if batch_size % world_size:
             raise ValueError(f"train.batch_size={batch_size} is not divisible by the world size {world_size}")
+        if on_policy not in ("never", "mixed", "always"):
+            raise ValueError(f"on_policy must be 'never', 'mixed' or 'always', got {on_policy!r}")
         if mixing not in ("coin", "fraction"):
             raise ValueError(f"gkd.mixing must be 'coin' or 'fraction', got {mixing!r}")
         if not 0 <= rank < world_size:
             raise ValueError(f"rank {rank} out of range for world size {world_size}")
         self.num_examples, self.batch_size, self.group_size = num_examples, batch_size, group_size
-        self.seed, self.method, self.lmbda, self.mixing = seed, method, lmbda, mixing
+        self.seed, self.on_policy_rows, self.lmbda, self.mixing = seed, on_policy, lmbda, mixing
         self.shuffle, self.world_size, self.rank = shuffle, world_size, rank
         per_rank = batch_size // world_size
         self.micro_batch_size = micro_batch_size or per_rank
@@ -107,9 +110,9 @@ class Batcher:
     def on_policy(self, step: int) -> list[bool]:
         """Per-row on-policy flags of the global batch (rules 2-4)."""
         B = self.batch_size
-        if self.method == "sft":
+        if self.on_policy_rows == "never":
             return [False] * B
-        if self.method == "rl":
+        if self.on_policy_rows == "always":
             return [True] * B
         if self.mixing == "fraction":
             k = int(round(self.lmbda * B))

@@ -1,11 +1,12 @@
 """Typed run configuration: one frozen dataclass per component, composed into ``RunConfig``.
 
-Contract (docs/interfaces.md, issue 5):
+Contract (docs/interfaces.md):
   * Presets (``distill.presets``) are plain functions returning a ``RunConfig``; variants are made
     with ``dataclasses.replace``.
   * ``apply_overrides(cfg, ["--train.lr=5e-5", ...])`` parses each value against the field's type
-    (bool, int, float, str, tuple[...], Optional[...]); an unknown section/field or a value of the
-    wrong type raises ``ValueError`` naming the field.
+    (bool, int, float, str, Literal[...] choices, tuple[...], Optional[...]); an unknown section/field
+    or a value of the wrong type raises ``ValueError`` naming the field. Every field has a one-line
+    docstring under it; ``describe()`` lists them (``train.py --help-config``).
   * ``to_dict`` / ``from_dict`` round-trip a config through JSON (``run_config.json`` in every
     checkpoint); ``format_config`` is what ``train.py`` prints at start.
 
@@ -23,15 +24,15 @@ import math
 import types
 import typing
 from dataclasses import dataclass, field
-from typing import Any, Optional
+from typing import Any, Literal, Optional
 
 __all__ = [
     "ModelConfig", "DataConfig", "TrainConfig", "GKDConfig", "RLConfig", "SamplingConfig",
     "CheckpointConfig", "LogConfig", "RunConfig", "METHODS",
-    "apply_overrides", "to_dict", "from_dict", "format_config", "config_diff",
+    "apply_overrides", "to_dict", "from_dict", "format_config", "config_diff", "field_docs", "describe",
 ]
 
-METHODS = ("sft", "gkd", "rl")
+METHODS = ("sft", "gkd", "rl")  # the keys of distill.methods.METHODS (tests/test_config.py checks it)
 
 
 def _check_choice(section: str, name: str, value: Any, choices: tuple) -> None:
@@ -48,50 +49,71 @@ def _check_positive(section: str, name: str, value: Any, allow_zero: bool = Fals
         raise ValueError(f"{section}.{name} must be {'>= 0' if allow_zero else '> 0'}, got {value!r}")
 
 
+def _check_literals(section: str, obj) -> None:
+    """Every ``Literal[...]`` field of ``obj`` holds one of its choices (validated from the type)."""
+    hints = typing.get_type_hints(type(obj))
+    for f in dataclasses.fields(obj):
+        tp = hints[f.name]
+        if typing.get_origin(tp) is Literal:
+            _check_choice(section, f.name, getattr(obj, f.name), typing.get_args(tp))
+
+
 @dataclass(frozen=True)
 class ModelConfig:
     """Which models to train / distil from. ``student`` and ``teacher`` are an HF model directory
     or a model preset name (``distill.presets.MODEL_PRESETS``); the teacher must be a directory."""
 
     student: str = "tiny-student"
+    """The model trained: a model preset name (a fresh model) or an HF model directory."""
     teacher: Optional[str] = None
-    precision: str = "auto"  # auto = bf16 mixed precision on CUDA, fp32 on CPU
-    device: str = "auto"  # auto = CUDA when available | cpu | cuda
+    """gkd / rl: the teacher's HF model directory (its tokenizer and chat template are the run's)."""
+    precision: Literal["auto", "bf16", "fp32"] = "auto"
+    """auto: bf16 mixed precision with fp32 master weights on CUDA, fp32 on the CPU."""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """auto: CUDA when available."""
     gradient_checkpointing: bool = False
-    teacher_fsdp: bool = False  # shard the teacher too (default: replicated on every rank)
-    init_seed: int = 0  # init of a preset model
-    # gkd / rl: a student directory whose chat template differs from the teacher's renders with the
-    # teacher's (logged) instead of failing; the paper copies the teacher's template to the student
+    """Recompute each decoder block's activations in the backward (less memory, more compute)."""
+    teacher_fsdp: bool = False
+    """Shard the teacher with FSDP2 too (default: a full bf16 copy on every rank)."""
+    init_seed: int = 0
+    """Seed of a preset model's random initialisation."""
     adopt_teacher_template: bool = False
+    """gkd / rl: a student directory whose chat template differs from the teacher's renders with the
+    teacher's (logged) instead of failing; the paper copies the teacher's template to the student."""
 
     def __post_init__(self) -> None:
-        _check_choice("model", "precision", self.precision, ("auto", "bf16", "fp32"))
-        _check_choice("model", "device", self.device, ("auto", "cpu", "cuda"))
+        _check_literals("model", self)
 
 
 @dataclass(frozen=True)
 class DataConfig:
-    """GPT-Driver-style JSONL messages: ``path/train_file`` (and ``val_file`` for held-out use)."""
+    """GPT-Driver-style JSONL messages (``path/train_file``; docs/data_format.md)."""
 
     path: str = ""
+    """The data folder (``python -m planning_eval.synthetic`` or ``planning_eval.prepare`` layout)."""
     train_file: str = "train.json"
-    val_file: str = "val.json"
+    """The training split's JSONL file inside ``path``."""
     max_prompt_tokens: int = 2048
+    """A longer prompt is an error naming the example (nothing is truncated)."""
     max_answer_tokens: int = 512
-    max_examples: Optional[int] = None  # keep the first N training examples
+    """A longer answer (with its closing tokens) is an error naming the example."""
+    max_examples: Optional[int] = None
+    """Keep the first N training examples (None: all)."""
     shuffle: bool = True
-    group_by_length: bool = False  # batches of similar prompt + answer length (distill/batcher.py rule 7)
-    tokenizer_vocab_size: int = 1024  # BPE trained for preset models only
-    tokenizer_numbers: str = "digits"  # that BPE's number pieces: digits (Qwen's) | decimal (distill/tokenizer.py)
-    # qwen3_nothink: the paper's plain ChatML (LLaMA-Factory's template) | qwen3: Qwen3's stock template with
-    # thinking disabled (distill/chat.py); gkd / rl take the teacher's saved template, which must be of this kind
-    chat_template: str = "qwen3_nothink"
+    """Visit each epoch's examples in a seeded permutation (else in file order)."""
+    group_by_length: bool = False
+    """Batches of similar prompt + answer length (distill/batcher.py rule 7; HF's option of that name)."""
+    tokenizer_vocab_size: int = 1024
+    """Vocabulary of the BPE trained for a preset model (real checkpoints bring their tokenizer)."""
+    tokenizer_numbers: Literal["digits", "decimal"] = "digits"
+    """How that BPE cuts numbers: digits (Qwen's, one per digit) or decimal (``12`` ``.48``; distill/tokenizer.py)."""
+    chat_template: Literal["qwen3_nothink", "qwen3"] = "qwen3_nothink"
+    """qwen3_nothink: the paper's plain ChatML; qwen3: Qwen3's stock template, thinking off (distill/chat.py)."""
 
     def __post_init__(self) -> None:
+        _check_literals("data", self)
         for name in ("max_prompt_tokens", "max_answer_tokens", "max_examples", "tokenizer_vocab_size"):
             _check_positive("data", name, getattr(self, name))
-        _check_choice("data", "tokenizer_numbers", self.tokenizer_numbers, ("digits", "decimal"))
-        _check_choice("data", "chat_template", self.chat_template, ("qwen3_nothink", "qwen3"))
 
 
 @dataclass(frozen=True)
@@ -99,32 +121,41 @@ class TrainConfig:
     """Optimisation. HF/TRL defaults: AdamW (0.9, 0.999, 1e-8, wd 0), linear decay, clip 1.0."""
 
     lr: float = 5e-5
+    """Peak learning rate of AdamW."""
     betas: tuple[float, float] = (0.9, 0.999)
+    """AdamW's betas, each in [0, 1)."""
     eps: float = 1e-8
+    """AdamW's epsilon (> 0)."""
     weight_decay: float = 0.0
+    """AdamW's decoupled weight decay (>= 0)."""
     warmup_steps: int = 0
+    """Linear warm-up steps before the linear decay to 0."""
     epochs: int = 1
-    max_steps: Optional[int] = None  # stop (and end the schedule) after this many optimizer steps
-    batch_size: int = 8  # global sequences per optimizer step
-    micro_batch_size: int = 2  # largest per-rank micro-batch
+    """Passes over the training examples (a checkpoint after each with checkpoint.each_epoch)."""
+    max_steps: Optional[int] = None
+    """Stop (and end the schedule) after this many optimizer steps."""
+    batch_size: int = 8
+    """Global sequences per optimizer step, over all ranks and micro-batches."""
+    micro_batch_size: int = 2
+    """The largest per-rank micro-batch; the accumulation follows from the world size."""
     grad_clip: Optional[float] = 1.0
-    # global: sum over the step's valid tokens / their count (all micro-batches and ranks) | sequence: each
-    # sequence's token mean, averaged over the step's sequences (the paper's equations) | legacy: TRL's
-    # per-micro-batch token mean / accumulation steps (docs/method.md, "Normalisation")
-    loss_norm: str = "global"
-    # TRL's SFTConfig.completion_only_loss: False (sft only) trains on every token of the conversation,
-    # prompt included (a language-model warm-up); True supervises the answer alone
+    """Clip the global gradient norm to this (None: no clipping)."""
+    loss_norm: Literal["global", "sequence", "legacy"] = "global"
+    """global: token mean over the step; sequence: mean of each sequence's token mean (the paper's
+    equations); legacy: TRL's per-micro-batch token mean (docs/method.md, "Normalisation")."""
     completion_only_loss: bool = True
-    chunk_size: int = 1024  # rows per chunk of the fused losses
+    """sft only (TRL's name): False also trains on the prompt's tokens (a language-model warm-up)."""
+    chunk_size: int = 1024
+    """Rows per chunk of the fused losses."""
 
     def __post_init__(self) -> None:
+        _check_literals("train", self)
         _check_positive("train", "lr", self.lr)
         _check_positive("train", "eps", self.eps)
         _check_positive("train", "weight_decay", self.weight_decay, allow_zero=True)
         _check_positive("train", "warmup_steps", self.warmup_steps, allow_zero=True)
         for name in ("epochs", "max_steps", "batch_size", "micro_batch_size", "chunk_size", "grad_clip"):
             _check_positive("train", name, getattr(self, name))
-        _check_choice("train", "loss_norm", self.loss_norm, ("global", "sequence", "legacy"))
         if len(self.betas) != 2 or not all(math.isfinite(b) and 0.0 <= b < 1.0 for b in self.betas):
             raise ValueError(f"train.betas must be two numbers in [0, 1), got {self.betas!r}")
 
@@ -142,28 +173,35 @@ class TrainConfig:
 
 @dataclass(frozen=True)
 class GKDConfig:
-    """Generalized JSD (method.md sections 1 and 4). beta 0 = forward KL(T||S), 1 = reverse KL(S||T)."""
+    """Generalized JSD (docs/method.md, "Generalized JSD (the GKD loss)" and "On-policy and ground-truth
+    rows (lambda)"). beta 0 = forward KL(T||S), 1 = reverse KL(S||T)."""
 
     beta: float = 0.5
-    lmbda: float = 0.5  # on-policy share
-    mixing: str = "coin"  # coin: TRL's per-micro-batch flip | fraction: a fixed share of rows per batch
-    seq_kd: bool = False  # teacher-generated answers on off-policy rows
-    temperature: float = 1.0  # loss temperature tau (TRL's training path uses 1)
+    """Interpolation of the JSD in [0, 1]; the endpoints are TRL's KL special cases."""
+    lmbda: float = 0.5
+    """Share of on-policy (student-sampled) rows, in [0, 1]."""
+    mixing: Literal["coin", "fraction"] = "coin"
+    """coin: TRL's flip per micro-batch group; fraction: a fixed share of every batch's rows."""
+    seq_kd: bool = False
+    """Off-policy rows take teacher-sampled answers instead of the dataset's."""
+    temperature: float = 1.0
+    """Loss temperature tau dividing both logits (TRL's training path uses 1)."""
 
     def __post_init__(self) -> None:
+        _check_literals("gkd", self)
         if not 0.0 <= self.beta <= 1.0:
             raise ValueError(f"gkd.beta must be in [0, 1], got {self.beta}")
         if not 0.0 <= self.lmbda <= 1.0:
             raise ValueError(f"gkd.lmbda must be in [0, 1], got {self.lmbda}")
-        _check_choice("gkd", "mixing", self.mixing, ("coin", "fraction"))
         _check_positive("gkd", "temperature", self.temperature)
 
 
 @dataclass(frozen=True)
 class RLConfig:
-    """Sampled-token advantage (method.md section 2); always on-policy."""
+    """Sampled-token advantage (docs/method.md, "Sampled-token advantage (the RL baseline)"); always on-policy."""
 
-    logprob_temperature: Optional[float] = None  # None = the sampling temperature (the OPSD code)
+    logprob_temperature: Optional[float] = None
+    """Temperature of both log-probs of the advantage (None: the sampling temperature, as the OPSD code)."""
 
     def __post_init__(self) -> None:
         _check_positive("rl", "logprob_temperature", self.logprob_temperature)
@@ -174,10 +212,15 @@ class SamplingConfig:
     """Student (and seq_kd teacher) sampling; TRL's GKD defaults made explicit."""
 
     temperature: float = 0.9
+    """Sampling temperature of the rollouts (> 0)."""
     top_k: int = 0
+    """Keep the k most likely tokens (0: off)."""
     top_p: float = 1.0
+    """Nucleus sampling mass in (0, 1] (1: off)."""
     max_new_tokens: int = 512
-    per_example_seed: bool = True  # seed each example's rollout from (seed, step, example index)
+    """Tokens a rollout may add; a row that reaches it is supervised whole."""
+    per_example_seed: bool = True
+    """Seed each row's rollout from (seed, step, example): tokens independent of batching and ranks."""
 
     def __post_init__(self) -> None:
         _check_positive("sampling", "temperature", self.temperature)
@@ -189,9 +232,14 @@ class SamplingConfig:
 
 @dataclass(frozen=True)
 class CheckpointConfig:
-    every_steps: int = 0  # also write RUN/step_<n>/ every N steps (0 = off)
-    each_epoch: bool = True  # RUN/epoch_<k>/
-    save_state: bool = True  # optimizer / scheduler / RNG for --resume
+    """What the run writes into ``out`` (distill/checkpoint.py)."""
+
+    every_steps: int = 0
+    """Also write RUN/step_<n>/ every N steps (0: off)."""
+    each_epoch: bool = True
+    """Write RUN/epoch_<k>/ after each epoch."""
+    save_state: bool = True
+    """Save optimizer, scheduler, RNG and data fingerprint for --resume."""
 
     def __post_init__(self) -> None:
         _check_positive("checkpoint", "every_steps", self.every_steps, allow_zero=True)
@@ -199,9 +247,14 @@ class CheckpointConfig:
 
 @dataclass(frozen=True)
 class LogConfig:
+    """The per-step log line, ``RUN/metrics.jsonl`` and the progress bar."""
+
     every_steps: int = 1
+    """Print the log line every N steps (metrics.jsonl gets every step)."""
     tqdm: bool = True
-    token_metrics: bool = True  # KL estimate and sampler/trainer logprob gap (one extra no-grad pass)
+    """Show a progress bar on rank 0."""
+    token_metrics: bool = True
+    """Log the sampler/trainer log-prob gap of on-policy tokens (one extra no-grad pass)."""
 
     def __post_init__(self) -> None:
         _check_positive("log", "every_steps", self.every_steps)
@@ -209,9 +262,14 @@ class LogConfig:
 
 @dataclass(frozen=True)
 class RunConfig:
+    """One training run: the method, its seed and output folder, and one section per component."""
+
     method: str = "sft"
+    """One of the methods of distill/methods.py: sft, gkd, rl."""
     seed: int = 42
+    """Seeds the data order, the coins and every rollout (with the step and the example)."""
     out: str = ""
+    """The run directory (checkpoints, metrics.jsonl, run_config.json)."""
     model: ModelConfig = field(default_factory=ModelConfig)
     data: DataConfig = field(default_factory=DataConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
@@ -226,15 +284,50 @@ class RunConfig:
 
     def validate_for_training(self) -> None:
         """Cross-field checks that only matter once a run starts."""
+        from distill.methods import method
+
         if not self.data.path:
             raise ValueError("data.path is empty: pass --data DIR")
         if not self.out:
             raise ValueError("out is empty: pass --out RUN")
-        if self.method in ("gkd", "rl") and not self.model.teacher:
+        if method(self.method).needs_teacher and not self.model.teacher:
             raise ValueError(f"method {self.method!r} needs a teacher: pass --teacher CKPT")
         if not self.train.completion_only_loss and self.method != "sft":
             raise ValueError(f"train.completion_only_loss=false is an sft option; method {self.method!r} "
                              "trains on its completions only")
+
+
+def field_docs(cls) -> dict[str, str]:
+    """The one-line docstrings written under the fields of a config dataclass (read from its source)."""
+    import ast
+    import inspect
+    import textwrap
+
+    body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0].body
+    docs = {}
+    for prev, node in zip(body, body[1:]):
+        if (isinstance(prev, ast.AnnAssign) and isinstance(prev.target, ast.Name) and isinstance(node, ast.Expr)
+                and isinstance(node.value, ast.Constant) and isinstance(node.value.value, str)):
+            docs[prev.target.id] = " ".join(node.value.value.split())
+    return docs
+
+
+def describe() -> str:
+    """Every config field with its type, default and docstring (``train.py --help-config``)."""
+    lines = []
+    root = RunConfig()
+    for f in dataclasses.fields(RunConfig):
+        value = getattr(root, f.name)
+        if dataclasses.is_dataclass(value):
+            lines.append(f"[{f.name}] {' '.join((type(value).__doc__ or '').split())}")
+            hints, docs = typing.get_type_hints(type(value)), field_docs(type(value))
+            for g in dataclasses.fields(value):
+                tp = hints[g.name]
+                tp = tp.__name__ if isinstance(tp, type) else str(tp).replace("typing.", "")
+                lines.append(f"  --{f.name}.{g.name}={getattr(value, g.name)!r}  ({tp}) {docs.get(g.name, '')}")
+        else:
+            lines.append(f"--{f.name}={value!r}  {field_docs(RunConfig).get(f.name, '')}")
+    return "\n".join(lines)
 
 
 # ---- (de)serialisation and overrides ---------------------------------------------------------
@@ -246,6 +339,11 @@ def to_dict(cfg: Any) -> dict:
 def _convert(value: Any, tp: Any, where: str) -> Any:
     """Convert a JSON value or a CLI string to type ``tp`` (strict)."""
     origin = typing.get_origin(tp)
+    if origin is Literal:
+        choices = typing.get_args(tp)
+        if value not in choices:
+            raise ValueError(f"{where} must be one of {choices}, got {value!r}")
+        return value
     if origin in (typing.Union, types.UnionType):
         args = [a for a in typing.get_args(tp) if a is not type(None)]
         if value is None or (isinstance(value, str) and value.lower() in ("none", "null")):

@@ -35,6 +35,7 @@ import os
 import torch
 
 from distill.config import RunConfig
+from distill.methods import method
 from distill.model import CausalLM, Qwen3Config
 from distill.presets import MODEL_PRESETS, model_preset
 
@@ -73,7 +74,7 @@ def estimate(cfg: RunConfig, *, world_size: int = 8, prompt_tokens: int = 1024) 
     """The per-GPU memory estimate of the module docstring, as a dict of GiB figures."""
     if world_size < 1:
         raise ValueError(f"world_size must be >= 1, got {world_size}")
-    on_policy = cfg.method in ("gkd", "rl")
+    on_policy = method(cfg.method).on_policy != "never"
     teacher_cfg = model_config(cfg.model.teacher) if on_policy and cfg.model.teacher else None
     vocab = teacher_cfg.vocab_size if teacher_cfg is not None else None
     student_cfg = model_config(cfg.model.student, vocab)

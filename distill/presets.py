@@ -4,7 +4,7 @@ Run presets:
   * ``tiny(method)``: CPU-sized runs that take seconds (tiny-teacher / tiny-student models,
     short sampling); the unit tests and the golden losses use it.
   * ``paper_teacher_sft(model_path)``, ``paper_gkd(student_path, teacher_path)``,
-    ``paper_rl(student_path, teacher_path)``: the seed paper's three settings (docs/method.md,
+    ``paper_rl(student_path, teacher_path)``: the paper's three settings (docs/method.md,
     "The paper's settings"): effective batch 8 with per-device micro-batches 4 / 2 / 1, lr 1e-4 /
     5e-5 / 5e-5, 5 epochs, a checkpoint per epoch, sampling temperature 0.9 (GKD) / 0.7 (RL), 512
     new tokens, the ``qwen3_nothink`` chat template. Normalisation: the teacher's SFT ``global``
@@ -26,6 +26,7 @@ from distill.config import (
     CheckpointConfig, DataConfig, GKDConfig, LogConfig, ModelConfig, RLConfig, RunConfig, SamplingConfig,
     TrainConfig,
 )
+from distill.qwen3_config import Qwen3Config
 
 __all__ = ["tiny", "paper_teacher_sft", "paper_gkd", "paper_rl", "build_preset", "RUN_PRESETS",
            "MODEL_PRESETS", "model_preset"]
@@ -48,8 +49,6 @@ MODEL_PRESETS = tuple(_MODEL_SHAPES)
 
 def model_preset(name: str, vocab_size: int | None = None):
     """``distill.model.Qwen3Config`` for a model preset; ``vocab_size`` defaults to Qwen3's 151,936."""
-    from distill.model import Qwen3Config
-
     if name not in _MODEL_SHAPES:
         raise ValueError(f"unknown model preset {name!r} (known: {list(MODEL_PRESETS)})")
     shape = dict(_MODEL_SHAPES[name])
@@ -108,26 +107,42 @@ def paper_rl(student_path: str, teacher_path: str) -> RunConfig:
     )
 
 
-RUN_PRESETS = ("tiny", "paper", "paper_teacher_sft", "paper_gkd", "paper_rl")
+def _paper(method: str, student: str, teacher: str) -> RunConfig:
+    """The paper's setting of ``method``."""
+    by_method = {"sft": lambda: paper_teacher_sft(student), "gkd": lambda: paper_gkd(student, teacher),
+                 "rl": lambda: paper_rl(student, teacher)}
+    if method not in by_method:
+        raise ValueError(f"unknown method {method!r} (expected one of {list(by_method)})")
+    return by_method[method]()
+
+
+def _only(method_of_preset: str, fn):
+    def build(method: str, student: str, teacher: str) -> RunConfig:
+        if method != method_of_preset:
+            raise ValueError(f"--config paper_{'teacher_sft' if method_of_preset == 'sft' else method_of_preset} is "
+                             f"for method {method_of_preset!r}, not {method!r}")
+        return fn(method, student, teacher)
+    return build
+
+
+# The registry of run presets: name -> (method, student, teacher) -> RunConfig.
+RUN_PRESETS = {
+    "tiny": lambda method, student, teacher: tiny(method),
+    "paper": _paper,
+    "paper_teacher_sft": _only("sft", _paper),
+    "paper_gkd": _only("gkd", _paper),
+    "paper_rl": _only("rl", _paper),
+}
 
 
 def build_preset(name: str, method: str, student: str | None = None, teacher: str | None = None) -> RunConfig:
-    """The CLI's ``--config NAME`` for ``--method``; ``paper`` picks the method's paper setting."""
-    if name == "tiny":
-        cfg = tiny(method)
-    elif name in ("paper", "paper_teacher_sft", "paper_gkd", "paper_rl"):
-        by_method = {"sft": "paper_teacher_sft", "gkd": "paper_gkd", "rl": "paper_rl"}
-        if method not in by_method:
-            raise ValueError(f"unknown method {method!r} (expected one of {list(by_method)})")
-        if name != "paper" and by_method[method] != name:
-            raise ValueError(f"--config {name} is for method {name.split('_')[-1]!r}, not {method!r}")
-        name = by_method[method]
-        if name == "paper_teacher_sft":
-            cfg = paper_teacher_sft(student or "")
-        else:
-            cfg = (paper_gkd if name == "paper_gkd" else paper_rl)(student or "", teacher or "")
-    else:
+    """The CLI's ``--config NAME`` for ``--method`` (``RUN_PRESETS``); ``student`` / ``teacher`` fill
+    the model fields."""
+    if name not in RUN_PRESETS:
         raise ValueError(f"unknown config preset {name!r} (known: {list(RUN_PRESETS)})")
+    if method not in ("sft", "gkd", "rl"):
+        raise ValueError(f"unknown method {method!r} (expected one of ['sft', 'gkd', 'rl'])")
+    cfg = RUN_PRESETS[name](method, student or "", teacher or "")
     model = cfg.model
     if student is not None:
         model = dataclasses.replace(model, student=student)

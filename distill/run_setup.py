@@ -21,16 +21,22 @@ import torch
 
 from distill.chat import check_student_template, set_chat_template, template_kind
 from distill.config import RunConfig
+from distill.methods import method
 from distill.data import read_messages
 from distill.model import CausalLM
 from distill.presets import MODEL_PRESETS, model_preset
 from distill.tokenizer import check_same_tokenizer, load_tokenizer, model_vocab_size, train_tokenizer
 
-__all__ = ["is_model_dir", "resolve_tokenizer", "build_student", "load_teacher", "compute_dtype"]
+__all__ = ["is_model_dir", "is_model_preset", "resolve_tokenizer", "build_student", "load_teacher", "compute_dtype"]
 
 
 def is_model_dir(path: str) -> bool:
     return os.path.isdir(path) and os.path.isfile(os.path.join(path, "config.json"))
+
+
+def is_model_preset(name: str) -> bool:
+    """A model preset name (a fresh model built from ``distill.presets``), not a directory."""
+    return name in MODEL_PRESETS
 
 
 def compute_dtype(cfg: RunConfig, device: torch.device) -> torch.dtype:
@@ -57,7 +63,7 @@ def resolve_tokenizer(cfg: RunConfig, student_source: str, log=print):
     if student_is_dir and not is_model_dir(student_source):
         raise ValueError(f"model {student_source!r} is neither a model preset {list(MODEL_PRESETS)} nor a model "
                          "directory with a config.json")
-    if cfg.method in ("gkd", "rl"):
+    if method(cfg.method).needs_teacher:
         teacher_dir = _check_teacher_path(cfg.model.teacher)
         tok = load_tokenizer(teacher_dir)
         kind = template_kind(tok)

@@ -1,34 +1,33 @@
-"""The training loop for ``sft``, ``gkd`` and ``rl``: one function, one block per phase.
+"""The training loop of every method in ``distill.methods`` (sft, gkd, rl), one function per phase.
 
-Per optimizer step (method.md sections 1-5):
-  1. Plan (``distill.batcher``): the global batch, its on-policy rows (coin / fraction / always /
-     never) and this rank's micro-batches; every row's rollout seed = f(seed, step, example).
-  2. Rollout: gather the student's full weights once into an inference copy (FSDP: one
-     all-gather per unit; a bf16 copy under mixed precision; the student itself on fp32 CPU),
-     then sample each on-policy row from its prompt in eval/inference mode with the explicit
-     sampling config. ``seq_kd`` samples the teacher for the off-policy rows.
-  3. Counts of the whole step, all micro-batches and ranks: N = valid (supervised) tokens, and the
-     number of sequences (for ``train.loss_norm=sequence``).
-  4. Per micro-batch: teacher scoring (frozen, eval, no grad, the same token ids), student
-     forward, fused loss on (hidden states, LM-head weight) with row i predicting token i+1:
-     sft = cross-entropy on the answer; gkd = generalized JSD (beta, tau); rl = sampled-token
-     advantage at the sampling temperature (``rl.logprob_temperature``). Each loss is a sum over
-     the micro-batch's valid tokens divided by N (``global``), or a sum of each sequence's token
-     mean divided by the step's sequence count (``sequence``, the paper's equations); backward
-     with gradient sync only on the last.
-  5. Optimizer: global grad-norm clipping, AdamW, linear schedule (optional warmup).
-  6. Logging (rank 0): a line per step, ``RUN/metrics.jsonl``, a tqdm bar; checkpoints per epoch
-     and every ``checkpoint.every_steps``.
+``train(cfg)`` builds a ``Run`` (``setup``) and then, per optimizer step (the math and semantics:
+docs/method.md):
+  1. ``plan``: the global batch, its on-policy rows (the method's rule: never / mixed / always) and
+     this rank's micro-batches; every row's rollout seed = f(seed, step, example) (distill.batcher).
+  2. ``rollout``: gather the student's full weights once into an inference copy (FSDP: one
+     all-gather per unit; a bf16 copy under mixed precision; the student itself on fp32 CPU), then
+     sample each on-policy row from its prompt in inference mode with the explicit sampling config.
+     ``gkd.seq_kd`` samples the teacher for the off-policy rows.
+  3. ``micro_batches``: each row is its prompt followed by its completion (sampled, or the dataset's
+     answer), right-padded; ``normalisation`` counts the supervised tokens and the sequences of the
+     whole step (all micro-batches and ranks) and picks the loss's denominator (``train.loss_norm``).
+  4. ``loss_and_backward``, per micro-batch: teacher scoring (frozen, eval, no grad, the same ids),
+     student forward, the method's fused loss on (hidden states, LM-head weight) with row i
+     predicting token i+1, backward with gradient sync only on the last micro-batch.
+  5. ``optimizer_step``: the step's loss and the global gradient norm must be finite (else
+     ``NonFiniteError``, before anything is applied), then clipping, AdamW and the linear schedule.
+  6. ``log_step`` and ``save_checkpoints`` (rank 0): a line per step, ``RUN/metrics.jsonl``, a tqdm
+     bar; checkpoints per epoch and every ``checkpoint.every_steps``.
 
 Deliberate deviations:
-  1. Normalisation by the global token count by default (so results do not depend on how the batch
+  1. The default normalisation is the global token count (results do not depend on how the batch
      is split or on the world size; ``sequence`` shares that property); ``train.loss_norm=legacy``
      restores TRL's per-micro-batch mean divided by the accumulation steps.
   2. FSDP2 averages gradients over ranks, so each rank's loss is multiplied by the world size.
-  3. With ``sampling.per_example_seed`` (default) a rank's on-policy rows are sampled in one
-     batched ``rollout.generate`` call with one seed per row, f(seed, step, example): each row's
-     tokens are those of the row sampled alone, so they do not depend on the world size or on
-     micro-batching. Off, one seed per (step, rank) call: faster on GPU, not rank-invariant.
+  3. With ``sampling.per_example_seed`` (default) a rank's on-policy rows are sampled in one batched
+     ``rollout.generate`` call with one seed per row: each row's tokens are those of the row
+     sampled alone, independent of the world size and micro-batching. Off, one seed per (step,
+     rank) call: faster on GPU, not rank-invariant.
   4. Training batches are right-padded (``distill.data.collate``): every row a valid prefix, so the
      model runs unmasked causal attention, ~7x faster on CPU than an explicit padding mask.
 """
@@ -39,24 +38,37 @@ import json
 import math
 import os
 import time
+from dataclasses import dataclass
 
 import torch
 
 import losses
 import rollout
 from distill import distributed as dd
-from distill.batcher import Batcher, derive_seed
+from distill.batcher import Batcher, Row, derive_seed
 from distill.checkpoint import (STATE_FILE, atomic_write_text, latest_checkpoint, load_run_config,
                                 load_trainer_state, read_generation_config, rng_state, save_checkpoint,
                                 set_rng_state, write_run_config)
 from distill.config import RunConfig, config_diff, format_config
-from distill.data import collate, load_examples
+from distill.data import Example, collate, load_examples
+from distill.methods import LossInputs, Method, method
 from distill.model import CausalLM
 from distill.run_dir import check_data_fingerprint, data_fingerprint, kept_metrics_lines, prepare_run_dir
-from distill.run_setup import build_student, compute_dtype, load_teacher, resolve_tokenizer
+from distill.run_setup import build_student, compute_dtype, is_model_preset, load_teacher, resolve_tokenizer
 from distill.tokenizer import eos_token_ids, load_tokenizer, pad_token_id, save_tokenizer
 
-__all__ = ["train", "linear_schedule", "token_logprobs", "NonFiniteError"]
+__all__ = ["train", "main_entry", "linear_schedule", "NonFiniteError", "Run", "MicroBatch", "StepTotals"]
+
+# Salts of the rollout seeds: derive_seed(row seed, salt). Distinct salts give the student's and the
+# teacher's samples of the same row independent noise.
+STUDENT_ROLLOUT_SALT = 0
+TEACHER_ROLLOUT_SALT = 0x7EAC  # gkd.seq_kd: the teacher's answers of off-policy rows
+SHARED_SEED_SALT = 0xB47C  # sampling.per_example_seed=false: one seed per (step, rank, model)
+
+
+class NonFiniteError(RuntimeError):
+    """A training step produced a loss or gradient norm that is not finite; the run stopped before
+    its optimizer step, so nothing of that step was applied or saved."""
 
 
 def linear_schedule(step: int, total: int, warmup: int) -> float:
@@ -66,20 +78,76 @@ def linear_schedule(step: int, total: int, warmup: int) -> float:
     return max(0.0, (total - step) / max(1, total - warmup))
 
 
-@torch.no_grad()
-def token_logprobs(hidden, weight, tokens, temperature: float = 1.0, chunk: int = 1024) -> torch.Tensor:
-    """log softmax(hidden @ weight.T / temperature)[tokens] in fp32, chunked over rows.
-    hidden (R, H), weight (V, H), tokens (R,) -> (R,)."""
-    out = []
-    for i in range(0, hidden.shape[0], chunk):
-        z = (hidden[i:i + chunk] @ weight.T).float() / temperature  # (C, V)
-        out.append(z.gather(-1, tokens[i:i + chunk, None]).squeeze(-1) - torch.logsumexp(z, -1))
-    return torch.cat(out) if out else hidden.new_zeros(0, dtype=torch.float32)
+@dataclass
+class MicroBatch:
+    """One micro-batch in the training layout (B rows, T columns, row i predicting token i + 1)."""
+
+    tokens: torch.Tensor  # (B, T) prompt + completion from column 0, right-padded
+    attn: torch.Tensor  # (B, T) bool, real tokens
+    mask: torch.Tensor  # (B, T-1) bool, positions whose next token is supervised
+    sampler_logprobs: torch.Tensor  # (B, T-1) the sampler's log-prob of each sampled next token (0 elsewhere)
+    on_policy: torch.Tensor  # (B,) bool, rows sampled by the student
 
 
-class NonFiniteError(RuntimeError):
-    """A training step produced a loss or gradient norm that is not finite; the run stopped before
-    its optimizer step, so nothing of that step was applied or saved."""
+@dataclass
+class StepTotals:
+    """The step's sums over micro-batches (then over ranks): the logged loss, the metric sums
+    weighted by supervised tokens, and the sampler/trainer log-prob gap of on-policy tokens."""
+
+    loss: float = 0.0
+    kl_sum: float = 0.0
+    entropy_sum: float = 0.0
+    supervised: float = 0.0
+    gap_sum: float = 0.0
+    gap_count: float = 0.0
+    gap_max: float = 0.0
+
+    def all_reduce(self, d) -> "StepTotals":
+        """Sums over ranks (the maximum for ``gap_max``)."""
+        sums = torch.tensor([self.loss, self.kl_sum, self.entropy_sum, self.supervised, self.gap_sum,
+                             self.gap_count], dtype=torch.float64, device=d.device)
+        sums = dd.all_reduce_sum(sums, d).tolist()
+        gap_max = torch.tensor(self.gap_max, dtype=torch.float64, device=d.device)
+        if d.enabled:
+            torch.distributed.all_reduce(gap_max, op=torch.distributed.ReduceOp.MAX)
+        return StepTotals(*sums, gap_max=gap_max.item())
+
+
+@dataclass
+class Run:
+    """Everything the steps of one run share, built once by ``setup``."""
+
+    cfg: RunConfig
+    d: dd.Dist
+    method: Method
+    dtype: torch.dtype
+    tokenizer: object
+    student: CausalLM
+    teacher: CausalLM | None
+    infer: CausalLM | None  # the student's inference copy (FSDP or bf16), None: sample the student itself
+    teacher_infer: CausalLM | None  # the teacher's (gathered under teacher_fsdp + seq_kd)
+    use_autocast: bool
+    eos: tuple[int, ...]
+    pad: int
+    examples: list[Example]
+    batcher: Batcher
+    micro: int
+    accum: int
+    total: int
+    optim: torch.optim.Optimizer
+    sched: torch.optim.lr_scheduler.LambdaLR
+    start: int
+    fingerprint: dict
+    base_generation: dict | None
+    metrics_path: str
+    last_saved: str | None
+    log: object
+
+
+def _sync(device) -> float:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    return time.perf_counter()
 
 
 def check_finite(step: int, phase: str, name: str, value: float, out: str, last_saved: str | None) -> None:
@@ -100,51 +168,36 @@ def _inference_copy(model: CausalLM, device, dtype) -> CausalLM:
     return copy
 
 
-def _sync(device) -> float:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-    return time.perf_counter()
+# ---- setup ---------------------------------------------------------------------------------------
+def _resume_checkpoint(cfg: RunConfig, resume: str | None) -> str | None:
+    if not resume:
+        return None
+    ckpt = resume if os.path.isfile(os.path.join(resume, STATE_FILE)) else latest_checkpoint(resume)
+    if ckpt is None:
+        raise FileNotFoundError(f"--resume {resume}: no checkpoint with {STATE_FILE} found")
+    diff = config_diff(load_run_config(ckpt), cfg)
+    if diff:
+        raise ValueError(f"--resume {ckpt} was written by another config (fields {diff} differ)")
+    return ckpt
 
 
-def _log(msg: str, d, bar) -> None:
-    """Rank 0 only; through tqdm's writer while the bar is shown."""
-    if d.is_main:
-        if bar.disable:
-            print(msg, flush=True)
-        else:
-            bar.write(msg)
-
-
-def train(cfg: RunConfig, *, resume: str | None = None, overwrite: bool = False,
-          allow_data_change: bool = False) -> list[dict]:
-    """Run training; returns the per-step metrics (on every rank, reduced over ranks).
-
-    ``resume``: a checkpoint, or a run directory (its latest checkpoint). ``overwrite``: start over
-    in an ``out`` that holds a run, removing its checkpoints and metrics (logged; distill.run_dir).
-    ``allow_data_change``: resume although the training file's fingerprint changed."""
-    from tqdm import tqdm
-
+def setup(cfg: RunConfig, *, resume: str | None = None, overwrite: bool = False,
+          allow_data_change: bool = False) -> Run:
+    """The run directory, tokenizer, models, data, optimizer and (with ``resume``) the restored state."""
     cfg.validate_for_training()
+    m = method(cfg.method)
     d = dd.setup(None if cfg.model.device == "auto" else cfg.model.device)
     dtype = compute_dtype(cfg, d.device)
     torch.manual_seed(cfg.seed)
-    ckpt = None
-    if resume:
-        ckpt = resume if os.path.isfile(os.path.join(resume, STATE_FILE)) else latest_checkpoint(resume)
-        if ckpt is None:
-            raise FileNotFoundError(f"--resume {resume}: no checkpoint with {STATE_FILE} found")
-        diff = config_diff(load_run_config(ckpt), cfg)
-        if diff:
-            raise ValueError(f"--resume {ckpt} was written by another config (fields {diff} differ)")
-
-    # ---- setup: run directory, tokenizer, models, data, optimizer ------------------------------
+    ckpt = _resume_checkpoint(cfg, resume)
     log = print if d.is_main else (lambda *_: None)
     if d.is_main:
         prepare_run_dir(cfg.out, resume=ckpt is not None, overwrite=overwrite, log=log)
     if d.enabled:
         torch.distributed.barrier()
+
     source = ckpt or cfg.model.student
-    if cfg.method == "sft" and not os.path.isdir(source):  # a BPE trained once, on rank 0
+    if not m.needs_teacher and is_model_preset(source):  # a fresh model: a BPE trained once, on rank 0
         tok_dir = os.path.join(cfg.out, "tokenizer")
         if d.is_main:
             save_tokenizer(resolve_tokenizer(cfg, source), tok_dir)
@@ -154,19 +207,16 @@ def train(cfg: RunConfig, *, resume: str | None = None, overwrite: bool = False,
     else:
         tokenizer = resolve_tokenizer(cfg, source, log=log)
     teacher = None
-    if cfg.method in ("gkd", "rl"):
+    if m.needs_teacher:
         teacher = load_teacher(cfg, d.device, dtype)
         if cfg.model.teacher_fsdp and d.enabled:
             dd.shard_model(teacher)
     student = build_student(cfg, source, tokenizer, teacher.config.vocab_size if teacher else None).to(d.device)
     if d.enabled:
         dd.shard_model(student, param_dtype=dtype if dtype != torch.float32 else None)
-    use_autocast = dtype != torch.float32 and not d.enabled
     infer = _inference_copy(student, d.device, dtype) if (d.enabled or dtype != torch.float32) else None
     teacher_infer = (_inference_copy(teacher, d.device, dtype) if teacher is not None and cfg.gkd.seq_kd
                      and cfg.model.teacher_fsdp and d.enabled else teacher)
-    eos, pad = eos_token_ids(tokenizer), pad_token_id(tokenizer)
-    base_generation = read_generation_config(source) if os.path.isdir(source) else None
 
     train_file = os.path.join(cfg.data.path, cfg.data.train_file)
     examples = load_examples(train_file, tokenizer, max_prompt_tokens=cfg.data.max_prompt_tokens,
@@ -174,7 +224,7 @@ def train(cfg: RunConfig, *, resume: str | None = None, overwrite: bool = False,
     fingerprint = data_fingerprint(train_file, len(examples))
     micro, accum = cfg.train.layout(d.world_size)
     batcher = Batcher(len(examples), batch_size=cfg.train.batch_size, group_size=cfg.train.micro_batch_size,
-                      seed=cfg.seed, method=cfg.method, lmbda=cfg.gkd.lmbda, mixing=cfg.gkd.mixing,
+                      seed=cfg.seed, on_policy=m.on_policy, lmbda=cfg.gkd.lmbda, mixing=cfg.gkd.mixing,
                       shuffle=cfg.data.shuffle, world_size=d.world_size, rank=d.rank, micro_batch_size=micro,
                       lengths=([len(e.prompt_ids) + len(e.answer_ids) for e in examples]
                                if cfg.data.group_by_length else None))
@@ -199,192 +249,241 @@ def train(cfg: RunConfig, *, resume: str | None = None, overwrite: bool = False,
         write_run_config(os.path.join(cfg.out, "run_config.json"), cfg)
         kept = kept_metrics_lines(metrics_path, start, log) if ckpt else []  # lines past the resumed step go
         atomic_write_text(metrics_path, "".join(kept))
-    bar = tqdm(total=total, initial=start, disable=not (d.is_main and cfg.log.tqdm), desc=cfg.method,
-               dynamic_ncols=True)
-    history, t_run = [], time.perf_counter()
-    last_saved = ckpt
-    samp = cfg.sampling
-    for step in range(start, total):
-        t0 = _sync(d.device)
-        mbs = batcher.rank_micro_batches(step)
+    return Run(cfg=cfg, d=d, method=m, dtype=dtype, tokenizer=tokenizer, student=student, teacher=teacher,
+               infer=infer, teacher_infer=teacher_infer, use_autocast=dtype != torch.float32 and not d.enabled,
+               eos=eos_token_ids(tokenizer), pad=pad_token_id(tokenizer), examples=examples, batcher=batcher,
+               micro=micro, accum=accum, total=total, optim=optim, sched=sched, start=start, fingerprint=fingerprint,
+               base_generation=read_generation_config(source) if os.path.isdir(source) else None,
+               metrics_path=metrics_path, last_saved=ckpt, log=log)
 
-        # ---- rollout ------------------------------------------------------------------------
-        sampled: dict[int, tuple[list[int], list[float]]] = {}  # row position -> (ids, sampler logprobs)
-        on_rows = [r for mb in mbs for r in mb if r.on_policy]
-        kd_rows = [r for mb in mbs for r in mb if not r.on_policy] if cfg.method == "gkd" and cfg.gkd.seq_kd else []
-        # every rank takes part in the weight gather when ANY rank has rows to sample
-        all_flags = batcher.on_policy(step)
-        need_kd = cfg.method == "gkd" and cfg.gkd.seq_kd and not all(all_flags)
-        if any(all_flags) or need_kd:
-            gen = student
-            if infer is not None and any(all_flags):
-                if d.enabled:
-                    dd.gather_for_inference(student, infer)
-                else:
-                    with torch.no_grad():
-                        for p, q in zip(infer.parameters(), student.parameters()):
-                            p.copy_(q)
-                gen = infer
-            was_training = student.training
-            gen.eval()
-            jobs = [(gen, on_rows, 0), (teacher_infer, kd_rows, 0x7EAC)]
-            if teacher_infer is not teacher and need_kd:
-                dd.gather_for_inference(teacher, teacher_infer)
-            with torch.inference_mode():
-                for model, rows, salt in jobs:
-                    if not rows:
-                        continue
-                    # one batched call; per-row seeds make each row's tokens those of the row alone
-                    seed = ([derive_seed(r.seed, salt) for r in rows] if samp.per_example_seed
-                            else derive_seed(cfg.seed, 0xB47C, step, d.rank, salt))
-                    ro = rollout.generate(model, [list(examples[r.example].prompt_ids) for r in rows],
-                                          max_new_tokens=samp.max_new_tokens, temperature=samp.temperature,
-                                          top_p=samp.top_p, top_k=samp.top_k, eos_token_ids=eos,
-                                          pad_token_id=pad, seed=seed)
-                    for b, r in enumerate(rows):
-                        m = ro.completion_mask[b]
-                        sampled[r.position] = (ro.tokens[b][m].tolist(), ro.logprobs[b][m].tolist())
-            student.train(was_training)
-        t_rollout = _sync(d.device) - t0
 
-        # ---- token count of the whole optimizer step ---------------------------------------
-        batches = []
-        for mb in mbs:
-            comps = [sampled[r.position][0] if r.position in sampled else list(examples[r.example].answer_ids)
-                     for r in mb]
-            tokens, attn, comp = collate([list(examples[r.example].prompt_ids) for r in mb], comps, pad)
-            lp = torch.zeros(comp.shape, dtype=torch.float32)  # sampler logprobs at their token positions
-            on = torch.tensor([r.on_policy for r in mb])
-            for b, r in enumerate(mb):
-                if r.on_policy:
-                    lp[b, comp[b]] = torch.tensor(sampled[r.position][1], dtype=torch.float32)
-            supervised = comp if cfg.train.completion_only_loss else attn  # attn: every token after the first
-            batches.append({k: v.to(d.device) for k, v in dict(tokens=tokens, attn=attn, mask=supervised[:, 1:],
-                                                               lp=lp[:, 1:], on=on).items()})
-        counts = torch.tensor([sum(int(b["mask"].sum()) for b in batches), sum(int(b["attn"].sum()) for b in batches),
-                               sum(int(b["mask"].any(-1).sum()) for b in batches)], dtype=torch.float64, device=d.device)
-        n_valid, n_tokens, n_seqs = (int(x) for x in dd.all_reduce_sum(counts, d).tolist())
-        if cfg.train.loss_norm == "global":  # sum over the step's valid tokens / their count
-            num_tokens, scale = max(n_valid, 1), float(d.world_size)
-        elif cfg.train.loss_norm == "sequence":  # each sequence's token mean / the step's sequence count
-            num_tokens, scale = max(n_seqs, 1), float(d.world_size)
-        else:  # legacy: TRL's per-micro-batch token mean / accumulation steps
-            num_tokens, scale = None, 1.0 / accum
-
-        # ---- per micro-batch: teacher scoring -> loss -> backward ---------------------------
-        t_teacher = t_student = 0.0
-        acc = torch.zeros(6, dtype=torch.float64, device=d.device)  # loss, kl*n, ent*n, n, gap sum, gap n
-        gap_max = torch.zeros((), dtype=torch.float64, device=d.device)
-        for i, b in enumerate(batches):
-            dd.set_grad_sync(student, i == len(batches) - 1)
-            targets, mask = b["tokens"][:, 1:], b["mask"]
-            ts = _sync(d.device)
-            h_t = w_t = None
-            if teacher is not None:
-                with torch.no_grad():
-                    h_t = teacher.hidden_states(b["tokens"], b["attn"])[:, :-1]  # (B, T-1, K)
-                    w_t = teacher.lm_head_weight  # (V, K)
-            tt = _sync(d.device)
-            t_teacher += tt - ts
-            ctx = torch.autocast(d.device.type, dtype=dtype) if use_autocast else contextlib.nullcontext()
-            with ctx:
-                h_s = student.hidden_states(b["tokens"], b["attn"])[:, :-1]  # (B, T-1, H)
-            if use_autocast:  # the final norm returns fp32 under autocast; the loss upcasts its logits itself
-                h_s = h_s.to(dtype)
-            w_s = student.lm_head_weight.to(h_s.dtype)  # (V, H)
-            weights = losses.sequence_weights(mask) if cfg.train.loss_norm == "sequence" else None
-            common = dict(num_tokens=num_tokens, chunk_size=cfg.train.chunk_size, weights=weights,
-                          return_metrics=True)
-            if cfg.method == "sft":
-                loss, met = losses.fused_linear_cross_entropy(h_s, w_s, targets, mask, **common)
-                kl, ent = 0.0, met["entropy"]
-            elif cfg.method == "gkd":
-                loss, met = losses.fused_linear_jsd(h_s, w_s, h_t, w_t, mask, beta=cfg.gkd.beta,
-                                                    temperature=cfg.gkd.temperature, tokens=targets, **common)
-                kl, ent = met["kl_estimate"], met["student_entropy"]
-            else:
-                loss, met = losses.fused_linear_advantage(
-                    h_s, w_s, h_t, w_t, targets, mask, temperature=cfg.rl.logprob_temperature or samp.temperature,
-                    **common)
-                kl, ent = met["kl_estimate"], met["student_entropy"]
-            # before backward: FSDP frees the unsharded weights after it
-            on_mask = mask & b["on"][:, None]
-            if cfg.log.token_metrics and bool(on_mask.any()):
-                trainer_lp = token_logprobs(h_s.detach()[on_mask], w_s.detach(), targets[on_mask],
-                                            samp.temperature, cfg.train.chunk_size)
-                gap = (trainer_lp.double() - b["lp"][on_mask].double()).abs()
-                acc[4] += gap.sum()
-                acc[5] += gap.numel()
-                gap_max = torch.maximum(gap_max, gap.max())
-            (loss * scale).backward()
-            n_mb = float(mask.sum())
-            acc[:4] += torch.tensor([float(loss.detach()) * (scale / d.world_size if num_tokens is None else 1.0),
-                                     float(kl) * n_mb, float(ent) * n_mb, n_mb], dtype=torch.float64,
-                                    device=d.device)
-            t_student += _sync(d.device) - tt
-
-        # ---- optimizer step: only with a finite loss and gradient norm (the same on every rank) ---
-        acc = dd.all_reduce_sum(acc, d)
+# ---- the phases of a step ------------------------------------------------------------------------
+def rollout_phase(run: Run, step: int, mbs: list[list[Row]]) -> dict[int, tuple[list[int], list[float]]]:
+    """Sample the on-policy rows (and, with ``gkd.seq_kd``, the teacher's answers of the others):
+    row position -> (completion ids, the sampler's log-probs)."""
+    cfg, d, samp = run.cfg, run.d, run.cfg.sampling
+    seq_kd = cfg.method == "gkd" and cfg.gkd.seq_kd
+    on_rows = [r for mb in mbs for r in mb if r.on_policy]
+    kd_rows = [r for mb in mbs for r in mb if not r.on_policy] if seq_kd else []
+    all_flags = run.batcher.on_policy(step)  # every rank joins the weight gather when ANY rank samples
+    need_kd = seq_kd and not all(all_flags)
+    sampled: dict[int, tuple[list[int], list[float]]] = {}
+    if not (any(all_flags) or need_kd):
+        return sampled
+    gen = run.student
+    if run.infer is not None and any(all_flags):
         if d.enabled:
-            torch.distributed.all_reduce(gap_max, op=torch.distributed.ReduceOp.MAX)
-        check_finite(step + 1, "loss and backward", "loss", acc[0].item(), cfg.out, last_saved)
-        to = _sync(d.device)
-        grad_norm = dd.clip_grad_norm(list(student.parameters()), cfg.train.grad_clip, d)
-        check_finite(step + 1, "optimizer", "grad_norm", grad_norm, cfg.out, last_saved)
-        lr = sched.get_last_lr()[0]
-        optim.step()
-        sched.step()
-        optim.zero_grad(set_to_none=True)
-        t_optim = _sync(d.device) - to
+            dd.gather_for_inference(run.student, run.infer)
+        else:
+            with torch.no_grad():
+                for p, q in zip(run.infer.parameters(), run.student.parameters()):
+                    p.copy_(q)
+        gen = run.infer
+    was_training = run.student.training
+    gen.eval()
+    if run.teacher_infer is not run.teacher and need_kd:
+        dd.gather_for_inference(run.teacher, run.teacher_infer)
+    with torch.inference_mode():
+        for model, rows, salt in ((gen, on_rows, STUDENT_ROLLOUT_SALT), (run.teacher_infer, kd_rows,
+                                                                         TEACHER_ROLLOUT_SALT)):
+            if not rows:
+                continue
+            # one batched call; per-row seeds make each row's tokens those of the row alone
+            seed = ([derive_seed(r.seed, salt) for r in rows] if samp.per_example_seed
+                    else derive_seed(cfg.seed, SHARED_SEED_SALT, step, d.rank, salt))
+            ro = rollout.generate(model, [list(run.examples[r.example].prompt_ids) for r in rows],
+                                  max_new_tokens=samp.max_new_tokens, temperature=samp.temperature, top_p=samp.top_p,
+                                  top_k=samp.top_k, eos_token_ids=run.eos, pad_token_id=run.pad, seed=seed)
+            for b, r in enumerate(rows):
+                keep = ro.completion_mask[b]
+                sampled[r.position] = (ro.tokens[b][keep].tolist(), ro.logprobs[b][keep].tolist())
+    run.student.train(was_training)
+    return sampled
 
-        # ---- logging and checkpoints --------------------------------------------------------
-        t_step = _sync(d.device) - t0
-        done = step + 1
-        n = max(acc[3].item(), 1.0)
-        rec = {"step": done, "epoch": done / batcher.steps_per_epoch, "loss": acc[0].item(),
-               "kl_estimate": acc[1].item() / n, "entropy": acc[2].item() / n,
-               "on_policy": sum(batcher.on_policy(step)) / cfg.train.batch_size, "valid_tokens": n_valid,
-               "tokens": n_tokens, "tokens_per_s": n_tokens / t_step, "lr": lr, "grad_norm": grad_norm,
-               "t_rollout": t_rollout, "t_teacher": t_teacher, "t_student": t_student, "t_optim": t_optim,
-               "t_step": t_step,
-               "logprob_gap_mean": acc[4].item() / acc[5].item() if acc[5].item() else None,
-               "logprob_gap_max": gap_max.item() if acc[5].item() else None}
+
+def micro_batches(run: Run, mbs: list[list[Row]], sampled: dict) -> list[MicroBatch]:
+    """The training layout of this rank's micro-batches (sampled completions where a row has one)."""
+    out = []
+    for mb in mbs:
+        comps = [sampled[r.position][0] if r.position in sampled else list(run.examples[r.example].answer_ids)
+                 for r in mb]
+        tokens, attn, comp = collate([list(run.examples[r.example].prompt_ids) for r in mb], comps, run.pad)
+        lp = torch.zeros(comp.shape, dtype=torch.float32)  # sampler logprobs at their token positions
+        for b, r in enumerate(mb):
+            if r.on_policy:
+                lp[b, comp[b]] = torch.tensor(sampled[r.position][1], dtype=torch.float32)
+        supervised = comp if run.cfg.train.completion_only_loss else attn  # attn: every token after the first
+        dev = run.d.device
+        out.append(MicroBatch(tokens=tokens.to(dev), attn=attn.to(dev), mask=supervised[:, 1:].to(dev),
+                              sampler_logprobs=lp[:, 1:].to(dev), on_policy=torch.tensor([r.on_policy for r in mb]).to(dev)))
+    return out
+
+
+def normalisation(run: Run, batches: list[MicroBatch]) -> tuple[float | None, float, int, int]:
+    """(the losses' num_tokens, the scale of each rank's loss, supervised tokens, tokens) of the
+    whole step, all micro-batches and ranks (``train.loss_norm``; docs/method.md, "Normalisation")."""
+    counts = torch.tensor([sum(int(b.mask.sum()) for b in batches), sum(int(b.attn.sum()) for b in batches),
+                           sum(int(b.mask.any(-1).sum()) for b in batches)], dtype=torch.float64, device=run.d.device)
+    n_valid, n_tokens, n_seqs = (int(x) for x in dd.all_reduce_sum(counts, run.d).tolist())
+    norm, world = run.cfg.train.loss_norm, float(run.d.world_size)
+    if norm == "global":  # sum over the step's valid tokens / their count
+        return max(n_valid, 1), world, n_valid, n_tokens
+    if norm == "sequence":  # each sequence's token mean / the step's sequence count
+        return max(n_seqs, 1), world, n_valid, n_tokens
+    return None, 1.0 / run.accum, n_valid, n_tokens  # legacy: TRL's per-micro-batch mean / accumulation
+
+
+def loss_and_backward(run: Run, batches: list[MicroBatch], num_tokens, scale: float):
+    """Teacher scoring, student forward, the method's loss and backward per micro-batch: returns the
+    step's (``StepTotals`` of this rank, teacher seconds, student seconds)."""
+    cfg, d, student, teacher = run.cfg, run.d, run.student, run.teacher
+    totals, t_teacher, t_student = StepTotals(), 0.0, 0.0
+    for i, b in enumerate(batches):
+        dd.set_grad_sync(student, i == len(batches) - 1)
+        targets = b.tokens[:, 1:]
+        ts = _sync(d.device)
+        h_t = w_t = None
+        if teacher is not None:
+            with torch.no_grad():
+                h_t = teacher.hidden_states(b.tokens, b.attn)[:, :-1]  # (B, T-1, K)
+                w_t = teacher.lm_head_weight  # (V, K)
+        tt = _sync(d.device)
+        t_teacher += tt - ts
+        ctx = torch.autocast(d.device.type, dtype=run.dtype) if run.use_autocast else contextlib.nullcontext()
+        with ctx:
+            h_s = student.hidden_states(b.tokens, b.attn)[:, :-1]  # (B, T-1, H)
+        if run.use_autocast:  # the final norm returns fp32 under autocast; the loss upcasts its logits itself
+            h_s = h_s.to(run.dtype)
+        w_s = student.lm_head_weight.to(h_s.dtype)  # (V, H)
+        weights = losses.sequence_weights(b.mask) if cfg.train.loss_norm == "sequence" else None
+        loss, met = run.method.loss(LossInputs(h_s, w_s, h_t, w_t, targets, b.mask, weights, num_tokens,
+                                               cfg.train.chunk_size), cfg)
+        on_mask = b.mask & b.on_policy[:, None]
+        if cfg.log.token_metrics and bool(on_mask.any()):  # before backward: FSDP frees the unsharded weights
+            trainer_lp = losses.token_logprobs(h_s.detach()[on_mask], w_s.detach(), targets[on_mask],
+                                               cfg.sampling.temperature, cfg.train.chunk_size)
+            gap = (trainer_lp.double() - b.sampler_logprobs[on_mask].double()).abs()
+            totals.gap_sum += gap.sum().item()
+            totals.gap_count += gap.numel()
+            totals.gap_max = max(totals.gap_max, gap.max().item())
+        (loss * scale).backward()
+        n_mb = float(b.mask.sum())
+        totals.loss += float(loss.detach()) * (scale / d.world_size if num_tokens is None else 1.0)
+        totals.kl_sum += float(met["kl_estimate"]) * n_mb
+        totals.entropy_sum += float(met["entropy"]) * n_mb
+        totals.supervised += n_mb
+        t_student += _sync(d.device) - tt
+    return totals, t_teacher, t_student
+
+
+def optimizer_step(run: Run, step: int, totals: StepTotals) -> tuple[float, float]:
+    """Check the step (finite loss, finite gradient norm: the same on every rank), clip, step the
+    optimizer and the schedule. Returns (gradient norm, the step's learning rate)."""
+    check_finite(step + 1, "loss and backward", "loss", totals.loss, run.cfg.out, run.last_saved)
+    grad_norm = dd.clip_grad_norm(list(run.student.parameters()), run.cfg.train.grad_clip, run.d)
+    check_finite(step + 1, "optimizer", "grad_norm", grad_norm, run.cfg.out, run.last_saved)
+    lr = run.sched.get_last_lr()[0]
+    run.optim.step()
+    run.sched.step()
+    run.optim.zero_grad(set_to_none=True)
+    return grad_norm, lr
+
+
+def log_step(run: Run, rec: dict, bar, t_run: float) -> None:
+    """rank 0: the metrics.jsonl line of every step, the log line every ``log.every_steps``."""
+    if not run.d.is_main:
+        return
+    with open(run.metrics_path, "a") as f:
+        f.write(json.dumps(rec) + "\n")
+    done = rec["step"]
+    if done % run.cfg.log.every_steps and done != run.total:
+        return
+    eta = (time.perf_counter() - t_run) / (done - run.start) * (run.total - done)
+    gap = f" | lp-gap {rec['logprob_gap_mean']:.2e}" if rec["logprob_gap_mean"] is not None else ""
+    msg = (f"step {done}/{run.total} | loss {rec['loss']:.4f} | kl {rec['kl_estimate']:.4f} | on-policy "
+           f"{rec['on_policy']:.2f} | tok/s {rec['tokens_per_s']:.0f} | rollout {rec['t_rollout']:.2f}s "
+           f"({rec['t_rollout'] / rec['t_step']:.0%}) teacher {rec['t_teacher']:.2f}s student {rec['t_student']:.2f}s "
+           f"optim {rec['t_optim']:.2f}s{gap} | eta {int(eta // 60)}:{int(eta % 60):02d}")
+    if bar.disable:
+        print(msg, flush=True)
+    else:
+        bar.write(msg)
+
+
+def save_checkpoints(run: Run, done: int, log) -> None:
+    """``epoch_<k>`` at an epoch's end, ``step_<n>`` every ``checkpoint.every_steps`` and at the end."""
+    cfg, d, per_epoch = run.cfg, run.d, run.batcher.steps_per_epoch
+    names = []
+    if cfg.checkpoint.each_epoch and done % per_epoch == 0:
+        names.append(f"epoch_{done // per_epoch}")
+    if cfg.checkpoint.every_steps and done % cfg.checkpoint.every_steps == 0:
+        names.append(f"step_{done}")
+    if done == run.total and not names:
+        names.append(f"step_{done}")  # a run that ends mid-epoch still leaves its final state
+    if not names:
+        return
+    msd = dd.model_state_dict(run.student, d)
+    osd = dd.optim_state_dict(run.student, run.optim, d) if cfg.checkpoint.save_state else None
+    if d.is_main:
+        state = None if osd is None else {"step": done, "epoch": done / per_epoch, "optimizer": osd,
+                                          "scheduler": run.sched.state_dict(), "rng": rng_state(),
+                                          "world_size": d.world_size, "data_fingerprint": run.fingerprint}
+        for name in names:
+            save_checkpoint(os.path.join(cfg.out, name), model_state=msd, model_config=run.student.config,
+                            tokenizer=run.tokenizer, run_config=cfg, trainer_state=state,
+                            base_generation=run.base_generation)
+            log(f"saved {os.path.join(cfg.out, name)}")
+    run.last_saved = os.path.join(cfg.out, names[-1])
+    if d.enabled:
+        torch.distributed.barrier()
+
+
+def train_step(run: Run, step: int) -> dict:
+    """One optimizer step (phases 1-5); returns its metrics record (reduced over ranks)."""
+    d = run.d
+    t0 = _sync(d.device)
+    mbs = run.batcher.rank_micro_batches(step)
+    sampled = rollout_phase(run, step, mbs)
+    t_rollout = _sync(d.device) - t0
+    batches = micro_batches(run, mbs, sampled)
+    num_tokens, scale, n_valid, n_tokens = normalisation(run, batches)
+    totals, t_teacher, t_student = loss_and_backward(run, batches, num_tokens, scale)
+    totals = totals.all_reduce(d)
+    to = _sync(d.device)
+    grad_norm, lr = optimizer_step(run, step, totals)
+    t_optim = _sync(d.device) - to
+    t_step = _sync(d.device) - t0
+    done, n, gaps = step + 1, max(totals.supervised, 1.0), totals.gap_count
+    return {"step": done, "epoch": done / run.batcher.steps_per_epoch, "loss": totals.loss,
+            "kl_estimate": totals.kl_sum / n, "entropy": totals.entropy_sum / n,
+            "on_policy": sum(run.batcher.on_policy(step)) / run.cfg.train.batch_size, "valid_tokens": n_valid,
+            "tokens": n_tokens, "tokens_per_s": n_tokens / t_step, "lr": lr, "grad_norm": grad_norm,
+            "t_rollout": t_rollout, "t_teacher": t_teacher, "t_student": t_student, "t_optim": t_optim,
+            "t_step": t_step, "logprob_gap_mean": totals.gap_sum / gaps if gaps else None,
+            "logprob_gap_max": totals.gap_max if gaps else None}
+
+
+# ---- the loop ------------------------------------------------------------------------------------
+def train(cfg: RunConfig, *, resume: str | None = None, overwrite: bool = False,
+          allow_data_change: bool = False) -> list[dict]:
+    """Run training; returns the per-step metrics (on every rank, reduced over ranks).
+
+    ``resume``: a checkpoint, or a run directory (its latest checkpoint). ``overwrite``: start over
+    in an ``out`` that holds a run, removing its checkpoints and metrics (logged; distill.run_dir).
+    ``allow_data_change``: resume although the training file's fingerprint changed."""
+    from tqdm import tqdm
+
+    run = setup(cfg, resume=resume, overwrite=overwrite, allow_data_change=allow_data_change)
+    bar = tqdm(total=run.total, initial=run.start, disable=not (run.d.is_main and cfg.log.tqdm), desc=cfg.method,
+               dynamic_ncols=True)
+    log = (bar.write if not bar.disable else print) if run.d.is_main else (lambda *_: None)
+    history, t_run = [], time.perf_counter()
+    for step in range(run.start, run.total):
+        rec = train_step(run, step)
         history.append(rec)
         bar.update(1)
-        if d.is_main:
-            with open(metrics_path, "a") as f:
-                f.write(json.dumps(rec) + "\n")
-            if done % cfg.log.every_steps == 0 or done == total:
-                eta = (time.perf_counter() - t_run) / (done - start) * (total - done)
-                gap = f" | lp-gap {rec['logprob_gap_mean']:.2e}" if rec["logprob_gap_mean"] is not None else ""
-                _log(f"step {done}/{total} | loss {rec['loss']:.4f} | kl {rec['kl_estimate']:.4f} | on-policy "
-                     f"{rec['on_policy']:.2f} | tok/s {rec['tokens_per_s']:.0f} | rollout {t_rollout:.2f}s "
-                     f"({t_rollout / t_step:.0%}) teacher "
-                     f"{t_teacher:.2f}s student {t_student:.2f}s optim {t_optim:.2f}s{gap} | eta "
-                     f"{int(eta // 60)}:{int(eta % 60):02d}", d, bar)
-        names = []
-        if cfg.checkpoint.each_epoch and done % batcher.steps_per_epoch == 0:
-            names.append(f"epoch_{done // batcher.steps_per_epoch}")
-        if cfg.checkpoint.every_steps and done % cfg.checkpoint.every_steps == 0:
-            names.append(f"step_{done}")
-        if done == total and not names:
-            names.append(f"step_{done}")  # a run that ends mid-epoch still leaves its final state
-        if names:
-            msd = dd.model_state_dict(student, d)
-            osd = dd.optim_state_dict(student, optim, d) if cfg.checkpoint.save_state else None
-            if d.is_main:
-                tstate = None if osd is None else {"step": done, "epoch": done / batcher.steps_per_epoch,
-                                                   "optimizer": osd, "scheduler": sched.state_dict(),
-                                                   "rng": rng_state(), "world_size": d.world_size,
-                                                   "data_fingerprint": fingerprint}
-                for name in names:
-                    save_checkpoint(os.path.join(cfg.out, name), model_state=msd, model_config=student.config,
-                                    tokenizer=tokenizer, run_config=cfg, trainer_state=tstate,
-                                    base_generation=base_generation)
-                    _log(f"saved {os.path.join(cfg.out, name)}", d, bar)
-            last_saved = os.path.join(cfg.out, names[-1])
-            if d.enabled:
-                torch.distributed.barrier()
+        log_step(run, rec, bar, t_run)
+        save_checkpoints(run, rec["step"], log)
     bar.close()
     return history
 
@@ -395,4 +494,3 @@ def main_entry(cfg: RunConfig, resume: str | None = None, **options) -> list[dic
         return train(cfg, resume=resume, **options)
     finally:
         dd.teardown()
-

@@ -11,7 +11,7 @@ from ._rows import sequence_weights
 from .advantage import sampled_token_advantage
 from .fused import default_chunk_size, fused_linear_advantage, fused_linear_cross_entropy, fused_linear_jsd
 from .jsd import generalized_jsd
-from .metrics import entropy, kl_estimate, token_metrics
+from .metrics import entropy, kl_estimate, token_logprobs, token_metrics
 
 __all__ = [
     "generalized_jsd",
@@ -24,4 +24,5 @@ __all__ = [
     "kl_estimate",
     "entropy",
     "token_metrics",
+    "token_logprobs",
 ]

@@ -1,4 +1,5 @@
-"""Per-token diagnostics, computed without gradient (method.md section 2: log the KL estimate).
+"""Per-token diagnostics, computed without gradient (docs/method.md, "Sampled-token advantage (the RL
+baseline)": the KL estimate it logs).
 
 1. kl_estimate = mean over valid n of (log p_S(y_n) - log p_T(y_n)): the single-sample estimate of
    KL(p_S || p_T) at the student's own samples (unbiased when y ~ p_S at the same temperature).
@@ -77,3 +78,16 @@ def token_metrics(
         "kl_estimate": (s.gather(1, y) - t_y).sum() / count,
         "student_entropy": (-(s.exp() * s).sum(-1)).sum() / count,
     }
+
+
+@torch.no_grad()
+def token_logprobs(hidden: torch.Tensor, weight: torch.Tensor, tokens: torch.Tensor, temperature: float = 1.0,
+                   chunk: int = 1024) -> torch.Tensor:
+    """log_softmax(hidden @ weight.T / temperature)[tokens] in fp32, chunked over rows (no full logits).
+    hidden (R, H), weight (V, H), tokens (R,) -> (R,). The trainer compares these with the sampler's
+    log-probs of the same tokens (the log-prob gap metric)."""
+    out = []
+    for i in range(0, hidden.shape[0], chunk):
+        z = (hidden[i:i + chunk] @ weight.T).float() / temperature  # (C, V)
+        out.append(z.gather(-1, tokens[i:i + chunk, None]).squeeze(-1) - torch.logsumexp(z, -1))
+    return torch.cat(out) if out else hidden.new_zeros(0, dtype=torch.float32)

@@ -5,7 +5,7 @@ from distill.batcher import Batcher
 
 
 def plan(world, rank, **kw):
-    args = dict(batch_size=8, group_size=2, seed=42, method="gkd", lmbda=0.5)
+    args = dict(batch_size=8, group_size=2, seed=42, on_policy="mixed", lmbda=0.5)
     args.update(kw)
     return Batcher(40, world_size=world, rank=rank, micro_batch_size=min(2, 8 // world), **args)
 
@@ -36,8 +36,8 @@ def test_fraction_is_exact_per_batch():
 
 
 def test_methods():
-    assert not any(plan(1, 0, method="sft").on_policy(3))
-    assert all(plan(1, 0, method="rl").on_policy(3))
+    assert not any(plan(1, 0, on_policy="never").on_policy(3))
+    assert all(plan(1, 0, on_policy="always").on_policy(3))
 
 
 @pytest.mark.parametrize("world", [2, 4, 8])
@@ -60,11 +60,11 @@ def test_seeds_depend_on_step_and_example():
 
 def test_errors():
     with pytest.raises(ValueError, match="fewer than"):
-        Batcher(3, batch_size=8, group_size=2, seed=0, method="sft")
+        Batcher(3, batch_size=8, group_size=2, seed=0, on_policy="never")
     with pytest.raises(ValueError, match="world size"):
-        Batcher(40, batch_size=8, group_size=2, seed=0, method="sft", world_size=3)
+        Batcher(40, batch_size=8, group_size=2, seed=0, on_policy="never", world_size=3)
     with pytest.raises(ValueError, match="mixing"):
-        Batcher(40, batch_size=8, group_size=2, seed=0, method="gkd", mixing="half")
+        Batcher(40, batch_size=8, group_size=2, seed=0, on_policy="mixed", mixing="half")
 
 
 def test_group_by_length_visits_every_example_and_groups_lengths():
@@ -75,8 +75,8 @@ def test_group_by_length_visits_every_example_and_groups_lengths():
     rng = np.random.default_rng(0)
     n, B = 2 * MEGA_BATCHES * 8 + 13, 8  # two mega-batches, a partial third, a dropped tail
     lengths = rng.integers(100, 900, n)
-    grouped = Batcher(n, batch_size=B, group_size=2, seed=3, method="sft", lengths=lengths)
-    plain = Batcher(n, batch_size=B, group_size=2, seed=3, method="sft")
+    grouped = Batcher(n, batch_size=B, group_size=2, seed=3, on_policy="never", lengths=lengths)
+    plain = Batcher(n, batch_size=B, group_size=2, seed=3, on_policy="never")
     steps = grouped.steps_per_epoch
     for epoch in range(2):
         batches = [grouped.global_batch(epoch * steps + k) for k in range(steps)]
@@ -90,7 +90,7 @@ def test_group_by_length_visits_every_example_and_groups_lengths():
         # batches come in a shuffled order, not longest-first within each mega-batch
         firsts = [lengths[b[0]] for b in batches[:MEGA_BATCHES]]
         assert firsts != sorted(firsts, reverse=True)
-    again = Batcher(n, batch_size=B, group_size=2, seed=3, method="sft", lengths=lengths)
+    again = Batcher(n, batch_size=B, group_size=2, seed=3, on_policy="never", lengths=lengths)
     assert [again.global_batch(s) for s in range(steps)] == [grouped.global_batch(s) for s in range(steps)]
     assert grouped.global_batch(steps) != grouped.global_batch(0)  # a new grouping each epoch
 
@@ -99,9 +99,9 @@ def test_group_by_length_ranks_share_one_plan():
     import numpy as np
 
     lengths = np.arange(40) * 7 % 23
-    world = [Batcher(40, batch_size=8, group_size=2, seed=1, method="gkd", world_size=2, rank=r,
+    world = [Batcher(40, batch_size=8, group_size=2, seed=1, on_policy="mixed", world_size=2, rank=r,
                      micro_batch_size=2, lengths=lengths) for r in range(2)]
-    single = Batcher(40, batch_size=8, group_size=2, seed=1, method="gkd", micro_batch_size=2, lengths=lengths)
+    single = Batcher(40, batch_size=8, group_size=2, seed=1, on_policy="mixed", micro_batch_size=2, lengths=lengths)
     for step in range(7):
         rows = [row for r in world for mb in r.rank_micro_batches(step) for row in mb]
         assert rows == single.rows(step)
@@ -109,4 +109,4 @@ def test_group_by_length_ranks_share_one_plan():
 
 def test_group_by_length_needs_one_length_per_example():
     with pytest.raises(ValueError, match="one per example"):
-        Batcher(40, batch_size=8, group_size=2, seed=1, method="sft", lengths=[5] * 39)
+        Batcher(40, batch_size=8, group_size=2, seed=1, on_policy="never", lengths=[5] * 39)

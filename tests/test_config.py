@@ -42,7 +42,7 @@ def test_json_round_trip_and_diff():
     assert "gkd.beta = 0.5" in format_config(cfg)
 
 
-def test_paper_presets_match_method_md_section_6():
+def test_paper_presets_match_the_papers_settings():
     t, g, r = paper_teacher_sft("/q8"), paper_gkd("/q17", "/t"), paper_rl("/q17", "/t")
     assert (t.train.lr, t.train.micro_batch_size, t.train.layout(1)) == (1e-4, 4, (4, 2))
     assert (g.train.lr, g.train.layout(1), g.gkd.beta, g.gkd.lmbda) == (5e-5, (2, 4), 0.5, 0.5)
@@ -86,3 +86,35 @@ def test_model_presets():
     assert 4.0 < ratio < 6.5
     with pytest.raises(ValueError, match="unknown model preset"):
         model_preset("gpt2")
+
+
+def test_one_table_of_methods():
+    from distill.config import METHODS as CONFIG_METHODS
+    from distill.methods import METHODS, method
+
+    assert tuple(METHODS) == CONFIG_METHODS
+    assert {m.name: (m.needs_teacher, m.on_policy) for m in METHODS.values()} == {
+        "sft": (False, "never"), "gkd": (True, "mixed"), "rl": (True, "always")}
+    with pytest.raises(ValueError, match="unknown method 'dpo'"):
+        method("dpo")
+
+
+def test_every_field_has_a_docstring_and_choices_come_from_the_type():
+    import dataclasses
+
+    from distill.config import RunConfig, apply_overrides, describe, field_docs
+
+    root = RunConfig()
+    sections = [RunConfig] + [type(getattr(root, f.name)) for f in dataclasses.fields(RunConfig)
+                              if dataclasses.is_dataclass(getattr(root, f.name))]
+    for cls in sections:
+        docs = field_docs(cls)
+        plain = [f.name for f in dataclasses.fields(cls) if not dataclasses.is_dataclass(getattr(cls(), f.name))]
+        assert set(plain) <= set(docs), (cls.__name__, sorted(set(plain) - set(docs)))
+    text = describe()
+    assert "--train.loss_norm='global'" in text and "Literal['global', 'sequence', 'legacy']" in text
+    with pytest.raises(ValueError, match=r"train.loss_norm must be one of \('global', 'sequence', 'legacy'\)"):
+        apply_overrides(root, ["--train.loss_norm=tokens"])
+    with pytest.raises(ValueError, match=r"model.precision must be one of"):
+        dataclasses.replace(root.model, precision="fp16")
+    assert apply_overrides(root, ["--gkd.mixing=fraction"]).gkd.mixing == "fraction"
