@@ -18,7 +18,30 @@ import argparse
 def _generate(args):
     from distill.evaluate import main as evaluate_main  # the model side lives in distill
 
-    return evaluate_main(args)
+    return evaluate_main(checkpoint=args.checkpoint, data=args.data, split=args.split, out=args.out,
+                         max_new_tokens=args.max_new_tokens, batch_size=args.batch_size, limit=args.limit,
+                         device=args.device)
+
+
+def _score(args):
+    from planning_eval.commands import score_command
+
+    return score_command(pred=args.pred, baseline=args.baseline, data=args.data, gt=args.gt, out=args.out,
+                         name=args.name, collision_method=args.collision_method)
+
+
+def _compare(args):
+    from planning_eval.commands import compare_command
+
+    return compare_command(pred=args.pred, data=args.data, gt=args.gt, out=args.out,
+                           collision_method=args.collision_method)
+
+
+def _figure(args):
+    from planning_eval.commands import figure_command
+
+    return figure_command(data=args.data, out=args.out, token=args.token, auto=args.auto, pred=args.pred,
+                          split=args.split)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -78,12 +101,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None):
+    """Parse ``argv`` and run the subcommand; the packages take its options as keyword arguments."""
     args = build_parser().parse_args(argv)
-    if args.handler == "generate":
-        return _generate(args)
-    from planning_eval import commands
-
-    return {"score": commands.score_command, "compare": commands.compare_command, "figure": commands.figure_command}[args.handler](args)
+    return {"generate": _generate, "score": _score, "compare": _compare, "figure": _figure}[args.handler](args)
 
 
 if __name__ == "__main__":

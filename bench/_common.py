@@ -40,8 +40,9 @@ def tokenizer_for(data: str, vocab_size: int, *, splits=("train",), numbers: str
     """A BPE (``distill.tokenizer.train_tokenizer``) trained on the messages of ``data``'s ``splits``."""
     from distill.tokenizer import train_tokenizer
     from planning_eval import load_messages
+    from planning_eval.layout import split_file
 
-    texts = [m["content"] for name in splits for r in load_messages(os.path.join(data, f"{name}.json"))
+    texts = [m["content"] for name in splits for r in load_messages(split_file(data, name))
              for m in r["messages"]]
     return train_tokenizer(texts, vocab_size, numbers=numbers)
 

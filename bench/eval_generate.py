@@ -1,4 +1,4 @@
-"""Evaluation-generation benchmark (benchmarks.md E2): greedy answers for a validation split through
+"""Evaluation-generation benchmark (docs/benchmarks.md E2): greedy answers for a validation split through
 the project's path (``distill.evaluate.generate_answers`` -> ``rollout.generate``) vs a loop over HF
 ``generate`` on the same checkpoint.
 
@@ -39,6 +39,7 @@ from distill.data import render  # noqa: E402
 from distill.evaluate import generate_answers  # noqa: E402
 from distill.model import CausalLM, Qwen3Config  # noqa: E402
 from distill.tokenizer import eos_token_ids, load_tokenizer, model_vocab_size, pad_token_id, save_tokenizer  # noqa: E402
+from planning_eval.layout import split_file  # noqa: E402
 
 TINY = dict(hidden_size=256, intermediate_size=768, num_hidden_layers=4, num_attention_heads=4,
             num_key_value_heads=2, head_dim=64, tie_word_embeddings=True)
@@ -107,7 +108,7 @@ def main():
         ours = CausalLM.from_pretrained(ckpt, dtype=dtype, device=device).eval()
         hfs = {attn: AutoModelForCausalLM.from_pretrained(ckpt, dtype=dtype, attn_implementation=attn)
                .to(device).eval() for attn in args.hf_attn.split(",")}
-        records = planning_eval.load_messages(os.path.join(data, "val.json"))
+        records = planning_eval.load_messages(split_file(data, "val"))
     prompts = [render(tokenizer, r["messages"])[0] for r in records]
     lens = [len(x) for x in tokenizer(prompts, add_special_tokens=False)["input_ids"]]
     fns = {}

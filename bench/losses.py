@@ -1,4 +1,4 @@
-"""Benchmark L2-L4 (benchmarks.md): fused chunked losses vs plain logits + autograd.
+"""Benchmark L2-L4 (docs/benchmarks.md): fused chunked losses vs plain logits + autograd.
 
 For each case the plain variant is ``logits = hidden @ weight.T`` (teacher logits under no_grad)
 followed by the plain loss with autograd; the fused variant is the ``fused_linear_*`` function.

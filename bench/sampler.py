@@ -1,4 +1,4 @@
-"""Sampler benchmark (benchmarks.md S1-S6 and G1): rollout.generate vs HF generate, side by side.
+"""Sampler benchmark (docs/benchmarks.md S1-S6 and G1): rollout.generate vs HF generate, side by side.
 
     python bench/sampler.py                                  # CPU, reference tiny model
     python bench/sampler.py --device cuda --preset qwen3-1.7b-shape --dtype bfloat16 --cuda-graph

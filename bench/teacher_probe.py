@@ -4,7 +4,7 @@
         [--epochs 6] [--lr 3e-3] [--model '{"num_hidden_layers": 6}'] [--train '{"weight_decay": 0.1}']
         [--batch-size 8] [--num-train 2000] [--eval-epochs 3,6] [--seed 1]
 
-The miniature is a real experiment only if its teacher beats the constant-velocity baseline (issue 6).
+The miniature is a real experiment only if its teacher beats the constant-velocity baseline.
 This runs the mini recipe's teacher stage by itself, with what is being varied as options: the
 synthetic data of the mini recipe (written to ``DIR/data`` unless ``--data`` names an existing one),
 a BPE trained on it with the chosen number split (``distill.tokenizer``), the ``tiny-teacher``
@@ -51,6 +51,7 @@ def main(argv=None):
     from distill.tokenizer import model_vocab_size, save_tokenizer
     from distill.trainer import train
     from planning_eval import synthetic
+    from planning_eval.layout import split_file
 
     torch.set_num_threads(args.threads)
     recipe = RECIPES["mini"]
@@ -60,7 +61,7 @@ def main(argv=None):
         recipe = dataclasses.replace(recipe, batch_size=args.batch_size, micro_batch_size=args.batch_size)
     out = os.path.abspath(args.out)
     data = args.data or os.path.join(out, "data")
-    if args.data is None and not os.path.isfile(os.path.join(data, "val.json")):
+    if args.data is None and not split_file(data, "val").is_file():
         synthetic.write_dataset(data, recipe.num_train, recipe.num_val, recipe.data_seed, num_test=recipe.num_test,
                                 max_objects=recipe.max_objects)
     tok = _common.tokenizer_for(data, args.vocab or recipe.tokenizer_vocab, numbers=args.numbers)

@@ -1,4 +1,4 @@
-"""D4: time GKD steps of the tiny preset and print the phase breakdown (benchmarks.md D4).
+"""D4: time GKD steps of the tiny preset and print the phase breakdown (docs/benchmarks.md D4).
 
     OMP_NUM_THREADS=2 python bench/train_step.py [--steps 3] [--max-new-tokens 160] [--lmbda 1.0] [--batched-rollout]
 

@@ -9,6 +9,8 @@ Every file is written to a temp file in the target directory and moved into plac
 config.json is written last, so a directory with a config.json holds complete weights.
 
 Our module names differ from HF's only by the ``model.`` prefix on everything except ``lm_head``.
+Depends on the config type (``distill.qwen3_config``), never on ``distill.model``: the model imports
+this module for ``CausalLM.from_pretrained`` / ``save_pretrained``, not the reverse.
 """
 from __future__ import annotations
 
@@ -21,6 +23,8 @@ from typing import Any
 import torch
 from safetensors import safe_open
 from safetensors.torch import save_file
+
+from distill.qwen3_config import Qwen3Config
 
 __all__ = ["load_hf_checkpoint", "save_hf_checkpoint", "check_state_dict", "hf_name", "our_name", "umask_mode",
            "disk_full"]
@@ -42,8 +46,6 @@ def our_name(name: str) -> str:
 def load_hf_checkpoint(path: str | os.PathLike):
     """Read (Qwen3Config, {our name: tensor}) from an HF directory; raises FileNotFoundError /
     ValueError naming the missing file or the bad field."""
-    from distill.model import Qwen3Config
-
     path = os.fspath(path)
     if not os.path.isdir(path):
         raise FileNotFoundError(f"checkpoint directory not found: {path}")

@@ -8,7 +8,7 @@ waypoint k's x or y, in the integer part, the tenths or the hundredths, or anyth
 chain of thought, the meta action, punctuation). Prints the mean nats per (waypoint, coordinate,
 digit) and last one JSON line. A digit the model has not learnt at all costs about ln 10 = 2.30
 nats (uniform over ten digits); that is how the miniature's teacher was found to copy the integer
-part of y but not its tenths (issue 6's note).
+part of y but not its tenths with Qwen's one-digit number pieces (BENCHMARKS.md, teacher probe).
 
 Attribution is by characters: a token counts when the digits it decodes to all belong to one
 coordinate of the ``Trajectory:`` list and it spells nothing else but that number's decimal point.
@@ -107,15 +107,14 @@ def main(argv=None) -> dict:
     p.add_argument("--limit", type=int, default=64, help="first N examples of the split (default 64)")
     args = p.parse_args(argv)
 
-    from pathlib import Path
-
     from distill.data import load_examples
     from distill.model import CausalLM
     from distill.tokenizer import load_tokenizer
+    from planning_eval.layout import split_file
 
     model = CausalLM.from_pretrained(args.checkpoint).eval()
     tok = load_tokenizer(args.checkpoint)
-    examples = load_examples(Path(args.data) / f"{args.split}.json", tok, max_prompt_tokens=1 << 20,
+    examples = load_examples(split_file(args.data, args.split), tok, max_prompt_tokens=1 << 20,
                              max_answer_tokens=1 << 20, max_examples=args.limit)
     r = digit_losses(model, tok, examples)
     mean = _mean(r["total"], r["count"])

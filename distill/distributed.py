@@ -10,7 +10,7 @@ Contract:
     (the fp32 master weights stay in the shards).
   * ``gather_for_inference(model, copy)``: one all-gather per FSDP unit (``unshard``), copy the
     full weights into a plain inference model, reshard. Rollouts then run locally with no
-    per-step collectives (benchmarks.md D2).
+    per-step collectives (docs/benchmarks.md D2).
   * FSDP2's reduce-scatter AVERAGES over ranks; the loop multiplies its per-rank loss by the world
     size so that sum-over-global-tokens / N_global is what the shards receive (exact for powers of 2).
   * ``clip_grad_norm`` is the global norm over all shards (one all-reduce), with torch's formula

@@ -1,6 +1,7 @@
 """Greedy evaluation of a checkpoint on a data split: answers -> parsed plans -> metrics.
 
-Contract (``python eval.py generate ...`` calls ``main``; the pipeline calls ``evaluate_checkpoint``):
+Contract (``python eval.py generate ...`` calls ``main`` with its options as keyword arguments; the
+pipeline calls ``evaluate_checkpoint``):
   1. The prompts are the split's JSONL messages without the assistant answer, rendered with the
      checkpoint's own chat template in the Qwen3 no-think form (``distill.data.render``): exactly
      the prompts the models were trained on.
@@ -10,12 +11,13 @@ Contract (``python eval.py generate ...`` calls ``main``; the pipeline calls ``e
      depend on the batch size.
   3. Each answer is parsed by the strict parser (``planning_eval.parse_trajectory``); a frame that
      fails is a format error (counted, never dropped). The lenient parse is recorded beside it and
-     scored separately (``metrics_lenient.json``), as the spec asks.
+     scored separately (``metrics_lenient.json``; docs/data_format.md).
   4. Outputs in ``out_dir`` (each written atomically): ``answers.jsonl`` (token, prompt, answer,
      parsed), ``pred.pkl`` (token -> (6, 2) float array, strict parses only: the GPT-Driver
      prediction format ``eval.py score`` reads), ``metrics.json`` and ``metrics_lenient.json``.
 
-Ground truth: ``DATA/gt`` for the ``val`` split, ``DATA/gt_<split>`` for any other split
+Data folder paths come from ``planning_eval.layout``: the prompts are ``DATA/<split>.json``, the
+ground truth ``DATA/gt`` for the ``val`` split and ``DATA/gt_<split>`` for any other split
 (``planning_eval.synthetic`` writes ``gt_test`` for ``test``).
 """
 from __future__ import annotations
@@ -32,6 +34,7 @@ import rollout
 from distill.data import render
 from distill.model import CausalLM
 from distill.tokenizer import eos_token_ids, load_tokenizer, pad_token_id
+from planning_eval import layout
 from planning_eval.loaders import write_json, write_jsonl, write_pickle
 from planning_eval.metrics import format_table, score
 
@@ -39,11 +42,9 @@ __all__ = ["gt_dir_for", "generate_answers", "evaluate_checkpoint", "main"]
 
 
 def gt_dir_for(data_dir: str | os.PathLike, split: str) -> Path:
-    """The eval_share ground-truth folder of a split (``gt`` for val, ``gt_<split>`` otherwise)."""
-    path = Path(data_dir) / ("gt" if split == "val" else f"gt_{split}")
-    if not path.is_dir():
-        raise FileNotFoundError(f"no ground truth for split {split!r}: {path} does not exist")
-    return path
+    """``planning_eval.layout.gt_dir(data_dir, split, must_exist=True)`` (``gt`` for val,
+    ``gt_<split>`` otherwise; ``FileNotFoundError`` when missing). Kept for existing callers."""
+    return layout.gt_dir(data_dir, split, must_exist=True)
 
 
 def generate_answers(model, tokenizer, prompts: list[str], *, max_new_tokens: int = 512,
@@ -78,13 +79,15 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, data_dir: str | os.PathLi
     for name, value in (("limit", limit), ("batch_size", batch_size), ("max_new_tokens", max_new_tokens)):
         if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
             raise ValueError(f"{name} (--{name.replace('_', '-')}) must be an integer >= 1, got {value!r}")
-    records = planning_eval.load_messages(data_dir / f"{split}.json")
+    messages = layout.split_file(data_dir, split)
+    records = planning_eval.load_messages(messages)
     if limit is not None:
         records = records[:limit]
     for r in records:
         if r.get("token") is None:
-            raise ValueError(f"{data_dir / f'{split}.json'}: every line needs a 'token' to be scored")
-    gt = planning_eval.load_ground_truth(gt_dir_for(data_dir, split), tokens=[r["token"] for r in records])
+            raise ValueError(f"{messages}: every line needs a 'token' to be scored")
+    gt = planning_eval.load_ground_truth(layout.gt_dir(data_dir, split, must_exist=True),
+                                         tokens=[r["token"] for r in records])
 
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
@@ -116,13 +119,14 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, data_dir: str | os.PathLi
     return metrics
 
 
-def main(args) -> dict:
-    """``eval.py generate``: args has checkpoint, data, split, out, max_new_tokens, batch_size, limit."""
-    metrics = evaluate_checkpoint(args.checkpoint, args.data, args.split, args.out,
-                                  max_new_tokens=getattr(args, "max_new_tokens", 512),
-                                  batch_size=getattr(args, "batch_size", 16),
-                                  limit=getattr(args, "limit", None), device=getattr(args, "device", None))
-    print(format_table({Path(args.checkpoint).name: metrics}))
+def main(*, checkpoint: str | os.PathLike, data: str | os.PathLike, out: str | os.PathLike, split: str = "val",
+         max_new_tokens: int = 512, batch_size: int = 16, limit: int | None = None,
+         device: str | None = None) -> dict:
+    """``eval.py generate``: ``evaluate_checkpoint`` with ``eval.py``'s options as keyword
+    arguments, then the metrics table and one JSON line (n_frames, format_errors, l2_per_step)."""
+    metrics = evaluate_checkpoint(checkpoint, data, split, out, max_new_tokens=max_new_tokens,
+                                  batch_size=batch_size, limit=limit, device=device)
+    print(format_table({Path(checkpoint).name: metrics}))
     print(json.dumps({k: metrics[k] for k in ("n_frames", "format_errors", "l2_per_step")}))
     return metrics
 

@@ -1,4 +1,4 @@
-"""The main job end to end: the seed paper in miniature, from synthetic scenes to its Table 1.
+"""The main job end to end: the paper in miniature, from synthetic scenes to its Table 1.
 
 ``python -m distill.pipeline --recipe mini --out runs/mini`` (the README's ``make mini``) runs, in
 order, each stage once (a second invocation reuses every finished stage that ran with the same values
@@ -10,7 +10,7 @@ attempts):
   2. ``tokenizer``: a Qwen-style byte-level BPE trained on the training split (``distill.tokenizer``),
      numbers cut into their integer digits and a two-decimal fraction token (``.07``;
      ``tokenizer_numbers``): models trained from scratch on a CPU learn a waypoint's fraction as one
-     token, where Qwen's one-token-per-digit split left the tenths unlearnt (issue 6's note).
+     token, where Qwen's one-token-per-digit split left the tenths unlearnt (BENCHMARKS.md, teacher probe).
   3. ``init``: a teacher and a ~5x smaller student in the Qwen3 architecture (model presets),
      randomly initialised, saved as HF model directories carrying the tokenizer.
   4. ``teacher``: teacher SFT (cross-entropy on the answers), a checkpoint per epoch, in batches of
@@ -29,6 +29,13 @@ attempts):
      baseline, scored on the held-out test split.
  10. ``report``: ``report.md``, ``report.json``, ``qualitative.png`` (a hard turn, every model's
      plan), ``training_curves.png`` (loss and KL per step per run), ``checkpoint_sweep.png``.
+
+Why a ``Recipe`` beside ``RunConfig``: a recipe describes one experiment, five training runs and
+their evaluations over one synthetic dataset, so it holds what those runs share (data sizes, the
+models, batch sizes, the template, the students' learning rate and epochs) and what no single run
+has (which stages exist, the evaluation split sizes, the checkpoint sweep). Each training stage
+builds its ``RunConfig`` from the ``tiny`` run preset and the recipe's values (``_train_config``),
+so every run of a pipeline is an ordinary ``train.py`` run whose ``run_config.json`` says how it ran.
 
 Checkpoint selection: the lowest ST-P3 average L2 on val among the checkpoints whose format
 error rate is within 2 points of the best rate (a checkpoint that parses few frames cannot win
@@ -68,7 +75,7 @@ class Recipe:
     max_objects: int = 32
     tokenizer_vocab: int = 1024
     # how the BPE cuts numbers (distill.tokenizer): "decimal" gives each two-decimal fraction one token. With
-    # Qwen's one-digit pieces the tiny teacher never learnt the tenths of a waypoint (issue 6's note)
+    # Qwen's one-digit pieces the tiny teacher never learnt the tenths of a waypoint (BENCHMARKS.md, teacher probe)
     tokenizer_numbers: str = "decimal"
     chat_template: str = "qwen3_nothink"  # the paper's (distill.chat); every stage renders with it
     # normalisation of the gkd and rl losses (train.loss_norm; the SFT stages keep "global")
@@ -78,7 +85,7 @@ class Recipe:
     batch_size: int = 8
     micro_batch_size: int = 8
     # teacher SFT in batches of similar length (less padding, faster steps); the short student runs keep
-    # shuffled batches: with grouped batches every student of one mini run was worse (issue 6's note)
+    # shuffled batches: with grouped batches every student of one mini run was worse
     teacher_group_by_length: bool = True
     teacher_epochs: int = 6
     teacher_lr: float = 3e-3
@@ -258,14 +265,13 @@ def _sweep(recipe: Recipe, out: Path, data: Path, name: str, run_dir: Path, log)
 
 def constant_velocity_metrics(data: Path, split: str) -> dict:
     """``planning_eval.metrics.score`` of the constant-velocity baseline on every frame of ``split``."""
-    from distill.evaluate import gt_dir_for
-    from planning_eval import baselines, load_ground_truth, load_info, load_messages
+    from planning_eval import baselines, layout, load_ground_truth, load_info, load_messages
     from planning_eval.metrics import score
 
-    tokens = [r["token"] for r in load_messages(Path(data) / f"{split}.json")]
-    records = load_info(Path(data) / "cached_nuscenes_info.pkl")
+    tokens = [r["token"] for r in load_messages(layout.split_file(data, split))]
+    records = load_info(layout.info_file(data))
     return score(baselines.predict("constant_velocity", records, tokens),
-                 load_ground_truth(gt_dir_for(data, split), tokens=tokens), tokens=tokens)
+                 load_ground_truth(layout.gt_dir(data, split, must_exist=True), tokens=tokens), tokens=tokens)
 
 
 def _num_params(ckpt: str) -> int:
@@ -299,7 +305,7 @@ def _run(recipe: Recipe, out: Path, log, stop_after: str | None) -> dict:
     from distill.model import CausalLM
     from distill.presets import model_preset
     from distill.tokenizer import load_tokenizer, model_vocab_size, save_tokenizer, train_tokenizer
-    from planning_eval import load_messages, synthetic
+    from planning_eval import layout, load_messages, synthetic
 
     out.mkdir(parents=True, exist_ok=True)
     data = out / "data"
@@ -316,7 +322,7 @@ def _run(recipe: Recipe, out: Path, log, stop_after: str | None) -> dict:
         max_objects=recipe.max_objects)})
 
     def make_tokenizer():
-        texts = [m["content"] for r in load_messages(data / "train.json") for m in r["messages"]]
+        texts = [m["content"] for r in load_messages(layout.split_file(data, "train")) for m in r["messages"]]
         tok = train_tokenizer(texts, recipe.tokenizer_vocab, numbers=recipe.tokenizer_numbers,
                               chat_template=recipe.chat_template)
         save_tokenizer(tok, out / "tokenizer")

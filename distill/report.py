@@ -90,12 +90,13 @@ def _figures(out: Path, sweeps: dict) -> tuple[list[str], str | None]:
         return [], "matplotlib is not installed (pip install -e '.[plot]'): figures skipped"
     from planning_eval import load_info, load_messages
     from planning_eval.figures import pick_frame, plot_frame
+    from planning_eval import layout
     from planning_eval.loaders import load_predictions
 
     made = []
     # 1. qualitative: a hard turn of the test split, every model's plan
-    records = load_info(out / "data" / "cached_nuscenes_info.pkl")
-    tokens = [r["token"] for r in load_messages(out / "data" / "test.json")]
+    records = load_info(layout.info_file(out / "data"))
+    tokens = [r["token"] for r in load_messages(layout.split_file(out / "data", "test"))]
     preds = {}
     for name in ("teacher", "gkd", "rl", "sft_student"):
         path = out / "eval" / "test" / name / "pred.pkl"

@@ -1,4 +1,5 @@
-"""Sampled-token advantage, the dense-feedback RL baseline (method.md section 2), on plain logits.
+"""Sampled-token advantage, the dense-feedback RL baseline, on plain logits (docs/method.md, "Sampled-token
+advantage (the RL baseline)").
 
 With s = log_softmax(z_S / tau), t = log_softmax(z_T / tau) and y_n the student's sampled token:
 

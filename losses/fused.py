@@ -1,4 +1,5 @@
-"""Fused, chunked LM-head losses (method.md section 3): JSD, sampled-token advantage, cross-entropy.
+"""Fused, chunked LM-head losses (docs/method.md, "Fused, chunked losses"): JSD, sampled-token advantage,
+cross-entropy.
 
 The losses take hidden states and LM-head weights instead of logits, so the full (N, V) logits
 never exist. One ``torch.autograd.Function`` serves all three:

@@ -1,4 +1,5 @@
-"""Generalized Jensen-Shannon divergence, the GKD loss (method.md section 1), on plain logits.
+"""Generalized Jensen-Shannon divergence, the GKD loss, on plain logits (docs/method.md, "Generalized JSD
+(the GKD loss)").
 
 With s = log_softmax(z_S / tau), t = log_softmax(z_T / tau) over the vocabulary, S = e^s, T = e^t:
 

@@ -1,13 +1,14 @@
-"""Collision checks (spec: gpt_driver_format.md sections 5.2 and 5.3), vectorised over frames.
+"""Collision checks, vectorised over frames (docs/data_format.md, "Collision on the occupancy grid"
+and "Collision by box overlap").
 
 Shape letters: N frames, S future steps (6), M objects per step, K footprint cells (32).
 
-1. Occupancy grid (5.2, the published protocol): the axis-aligned 1.85 x 4.084 m ego box, centre
+1. Occupancy grid (the published protocol): the axis-aligned 1.85 x 4.084 m ego box, centre
    shifted +0.5 m forward, rasterised once at the grid centre (rows 97-104, columns 98-101). At a
    waypoint (x, y) the cells move to ``row = int(r0 + y/0.5)``, ``col = int(c0 - x/0.5)`` (numpy
    ``astype(int32)`` truncation, then clip to [0,199]); a step collides if any cell is occupied.
    Grids are bit-packed (``loaders.GroundTruth``).
-2. Box overlap (5.3): the ego box, oriented along the local heading of the trajectory, against each
+2. Box overlap: the ego box, oriented along the local heading of the trajectory, against each
    object's box at that step, with shapely polygons (interiors must intersect; touching edges do
    not count). Deliberate choices: the heading at step t is the direction of p_t - p_{t-1}
    (p_0 = origin), kept from the previous step when that displacement is under 0.2 m (start:

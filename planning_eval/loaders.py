@@ -1,4 +1,5 @@
-"""Loaders (and atomic writers) for the GPT-Driver files (spec: gpt_driver_format.md sections 2, 5.2).
+"""Loaders (and atomic writers) for the GPT-Driver files (docs/data_format.md, "The frame record" and
+"Evaluation ground truth").
 
 Every malformed input raises ``DataFormatError`` (a ``ValueError``) naming the file, the line or
 token, and the field.

@@ -1,12 +1,12 @@
-"""Planning metrics and the results table (spec: gpt_driver_format.md section 5).
+"""Planning metrics and the results table (docs/data_format.md, "Metrics").
 
-1. L2 (5.1): ``L2_t = sqrt(sum_xy mask_t * (pred - gt)^2)`` per frame and step, mean over frames.
-2. Collision (5.2, 5.3): per step, count(pred collides and the GT trajectory does not) / frames, in %,
+1. L2: ``L2_t = sqrt(sum_xy mask_t * (pred - gt)^2)`` per frame and step, mean over frames.
+2. Collision: per step, count(pred collides and the GT trajectory does not) / parsed frames, in %,
    not cumulative; methods ``occupancy_vehicle`` (UniAD-style vehicle grid),
    ``occupancy_vehicle_pedestrian`` (ST-P3/VAD-style grid) and ``box_overlap`` (shapely boxes).
 3. Summaries: UniAD = exact horizon (steps 2, 4, 6), ST-P3 = cumulative mean over steps 1..2k;
    both "avg" values are the mean of the three horizons.
-4. Format errors (5.4): a frame without a prediction (a missing token or None), or a prediction
+4. Format errors: a frame without a prediction (a missing token or None), or a prediction
    with a NaN or inf among its 12 numbers (or one so far off, near 1e308, that its L2 is beyond
    float64). They are counted and reported as a rate; geometry metrics use the parsed frames only
    (as the seed paper does), and N is printed.

@@ -1,4 +1,4 @@
-"""Parsing a model's answer into a (6,2) trajectory (spec: gpt_driver_format.md section 4).
+"""Parsing a model's answer into a (6,2) trajectory (docs/data_format.md, "Parsing a model's answer").
 
 1. ``parse_trajectory`` (strict, the project's rule): the answer's last ``Trajectory:`` header must be
    followed (whitespace only) by one bracketed list of exactly 6 ``(x,y)`` pairs of finite decimal

@@ -1,4 +1,4 @@
-"""Turn a real GPT-Driver download into the project's data layout (spec: gpt_driver_format.md 2, 3, 5).
+"""Turn a real GPT-Driver download into the project's data layout (docs/data_format.md, "Preparing real data").
 
 ``python -m planning_eval.prepare --gpt-driver DIR --out DIR [--gt DIR] [--messages FILE] [--copy]``
 
@@ -50,6 +50,8 @@ from pathlib import Path
 
 import numpy as np
 
+from . import layout
+from .layout import INFO_FILE, SPLITS_FILE
 from .loaders import (
     DataFormatError,
     boxes_from_record,
@@ -68,7 +70,6 @@ __all__ = ["EXPECTED_COUNTS", "GT_FILES", "prepare", "find_gt_dir", "compare_mes
 
 EXPECTED_COUNTS = {"train": 23388, "val": 5119, "val_all": 6019}
 GT_FILES = ("gt_traj.pkl", "gt_traj_mask.pkl", "planing_gt_segmentation_val", "vad_gt_seg.pkl")
-INFO_FILE, SPLIT_FILE = "cached_nuscenes_info.pkl", "split.json"
 JSONL_SPLITS = ("train", "val")
 ROUNDING = 0.005 + 1e-6  # ``:.2f`` printing error bound (m)
 GT_TOLERANCE = 1e-3  # m, gt_traj.pkl vs the record's future
@@ -85,7 +86,7 @@ def find_gt_dir(gpt_driver_dir, gt_dir=None) -> Path:
     if gt_dir is not None:
         candidates = [Path(gt_dir)]
     else:
-        candidates = [root / "gt", root]
+        candidates = [layout.gt_dir(root, layout.VAL_SPLIT), root]
     for cand in candidates:
         if (cand / GT_FILES[0]).is_file():
             missing = [n for n in GT_FILES if not (cand / n).is_file()]
@@ -199,7 +200,7 @@ def prepare(gpt_driver_dir, out_dir, *, gt_dir=None, messages=None, copy: bool =
     """
     root, out = Path(gpt_driver_dir), Path(out_dir)
     expected = EXPECTED_COUNTS if expected is None else expected
-    info_path, split_path = _require(root / INFO_FILE), _require(root / SPLIT_FILE)
+    info_path, split_path = _require(root / INFO_FILE), _require(root / SPLITS_FILE)
     gt_src = find_gt_dir(root, gt_dir)
     if messages is not None:
         _require(Path(messages))
@@ -257,21 +258,22 @@ def prepare(gpt_driver_dir, out_dir, *, gt_dir=None, messages=None, copy: bool =
     compared = compare_messages(messages, rendered, split) if messages is not None else None
     out.mkdir(parents=True, exist_ok=True)
     for name in JSONL_SPLITS:
-        write_jsonl(out / f"{name}.json", ({"token": t, "messages": rendered[t]} for t in split[name]))
+        write_jsonl(layout.split_file(out, name), ({"token": t, "messages": rendered[t]} for t in split[name]))
 
     # ---- files: links (or copies), then the ground truth check on the output -------------------
     files = {INFO_FILE: _link_or_copy(info_path, out / INFO_FILE, copy),
-             SPLIT_FILE: _link_or_copy(split_path, out / SPLIT_FILE, copy)}
+             SPLITS_FILE: _link_or_copy(split_path, out / SPLITS_FILE, copy)}
+    gt_out = layout.gt_dir(out, layout.VAL_SPLIT)
     for name in GT_FILES:
-        files[f"gt/{name}"] = _link_or_copy(gt_src / name, out / "gt" / name, copy)
+        files[f"{gt_out.name}/{name}"] = _link_or_copy(gt_src / name, gt_out / name, copy)
     val = split["val"]
     boxes = {}
     for tok in val:
         b, v = boxes_from_record(records[tok])
         boxes[tok] = {"boxes": b, "valid": v}
-    write_pickle(out / "gt" / "object_boxes.pkl", boxes)
-    files["gt/object_boxes.pkl"] = "written"
-    gt = load_ground_truth(out / "gt", tokens=val, segmentation=check_segmentation)
+    write_pickle(gt_out / "object_boxes.pkl", boxes)
+    files[f"{gt_out.name}/object_boxes.pkl"] = "written"
+    gt = load_ground_truth(gt_out, tokens=val, segmentation=check_segmentation)
     for i, tok in enumerate(val):
         fut = np.asarray(records[tok]["gt_ego_fut_trajs"], np.float64)[1:]
         d = np.abs((gt.traj[i] - fut) * (gt.mask[i] > 0)).max()

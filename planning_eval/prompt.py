@@ -1,13 +1,13 @@
-"""GPT-Driver prompt rendering, byte-exact (spec: gpt_driver_format.md section 3).
+"""GPT-Driver prompt rendering, byte-exact (docs/data_format.md, "Rendering the prompt and the answer").
 
 Renders the system, user and assistant messages of one frame record (the fields of
-``cached_nuscenes_info.pkl``, section 2 of the spec).
+``cached_nuscenes_info.pkl``; docs/data_format.md, "The frame record").
 
-1. User message (3.2): objects filtered (stays behind; beyond 20 m), annotation order, ``:.2f``.
-2. Assistant message (3.3): rule-based notable objects against a constant-acceleration ego estimate,
+1. User message: objects filtered (stays behind; beyond 20 m), annotation order, ``:.2f``.
+2. Assistant message: rule-based notable objects against a constant-acceleration ego estimate,
    the 31 meta actions ("CHANE" typo kept), then the ``Trajectory:`` block (no trailing newline).
 
-Deliberate choices where the spec leaves room:
+Deliberate choices where GPT-Driver's format leaves room:
 
 1. Arithmetic is done in the record's own float dtype (float32 for real and synthetic files), with
    the original code's promotions (the ego estimate is summed in float64), so that ``:.2f`` and the
@@ -159,7 +159,7 @@ def mission_goal(record: dict) -> str:
 
 
 def render_user_message(record: dict) -> str:
-    """The user message of section 3.2 (leading newline, every line ends in a newline)."""
+    """The user message (leading newline, every line ends in a newline)."""
     lines = ["", "Perception and Prediction:"]
     for i, name, points, valid in object_tracks(record):
         where = "unknown location" if not valid[-1] else _pair(points[-1, 0], points[-1, 1])
@@ -195,7 +195,7 @@ def ego_constant_acceleration(record: dict) -> np.ndarray:
 
 
 def notable_objects(record: dict) -> list[tuple[str, float, float, int]]:
-    """Flagged objects as ``(name, x, y, first_step)`` in annotation order (section 3.3)."""
+    """Flagged objects as ``(name, x, y, first_step)`` in annotation order (the notable-objects rule)."""
     ego = ego_constant_acceleration(record)
     boxes = _arr(record, "gt_boxes")
     out = []
@@ -213,7 +213,7 @@ def notable_objects(record: dict) -> list[tuple[str, float, float, int]]:
 
 
 def meta_action(record: dict) -> str:
-    """One of ``META_ACTIONS``, from the history's last step and the GT future (section 3.3)."""
+    """One of ``META_ACTIONS``, from the history's last step and the GT future."""
     his_diff = _arr(record, "gt_ego_his_diff")
     fut_diff = _arr(record, "gt_ego_fut_diff")
     fut = _arr(record, "gt_ego_fut_trajs")
@@ -244,7 +244,7 @@ def meta_action(record: dict) -> str:
 
 
 def render_assistant_message(record: dict) -> str:
-    """The assistant target of section 3.3 (no trailing newline)."""
+    """The assistant target: thoughts, meta action, trajectory (no trailing newline)."""
     lines = ["Thoughts:"]
     flagged = notable_objects(record)
     if not flagged:

@@ -47,6 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from .collision import GRID, RESOLUTION, _START, ego_boxes, footprint_cells, rectangles_overlap
+from .layout import gt_dir, info_file, split_file, splits_file
 from .loaders import GroundTruth, write_json, write_jsonl, write_pickle
 from .prompt import render_messages
 
@@ -425,14 +426,14 @@ def write_dataset(out_dir, num_train: int, num_val: int, seed: int, num_test: in
     split["val_all"] = list(split["val"])
     if num_test:
         split["test"] = toks[num_train + num_val :]
-    write_pickle(out / "cached_nuscenes_info.pkl", frames.records)
-    write_json(out / "split.json", split)
+    write_pickle(info_file(out), frames.records)
+    write_json(splits_file(out), split)
     for name in ("train", "val", "test"):
         if name in split:
-            write_jsonl(out / f"{name}.json", ({"token": t, "messages": render_messages(frames.records[t])} for t in split[name]))
-    _write_gt(out / "gt", frames, np.arange(num_train, num_train + num_val))
+            write_jsonl(split_file(out, name), ({"token": t, "messages": render_messages(frames.records[t])} for t in split[name]))
+    _write_gt(gt_dir(out, "val"), frames, np.arange(num_train, num_train + num_val))
     if num_test:
-        _write_gt(out / "gt_test", frames, np.arange(num_train + num_val, len(toks)))
+        _write_gt(gt_dir(out, "test"), frames, np.arange(num_train + num_val, len(toks)))
     return {k: len(v) for k, v in split.items()}
 
 

@@ -1,4 +1,4 @@
-"""Student sampling for on-policy distillation: a batched KV-cache sampler (method.md section 5).
+"""Student sampling for on-policy distillation: a batched KV-cache sampler (docs/method.md, "Sampling").
 
 ``rollout.generate(model, prompts, *, max_new_tokens, ...) -> rollout.Rollout``. The forward
 contract a model must implement is documented in ``rollout/sampler.py``; ``rollout.KVCache`` is

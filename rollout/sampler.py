@@ -3,7 +3,7 @@
 Shape legend: B batch rows, P longest prompt, N max_new_tokens, T = P + L total columns where
 L <= N is the longest completion produced, V vocabulary, S = P + N cache slots.
 
-Algorithm (method.md section 5):
+Algorithm (docs/method.md, "Sampling"):
   1. Left-pad the prompts to P; positions are cumsum(prompt_mask) - 1 per row, so a row's first
      real token has position 0 whatever its padding.
   2. Prefill: one cached forward over the (B, P) prompt block; logits of the last column only.
@@ -51,7 +51,7 @@ Deliberate choices:
      Every row draws once at every step, finished or not: a row's draws before its EOS are
      those of the alone run, and draws after it only feed forced pads. The forward stays batched;
      only the noise draw is per row (B small generator calls per step). An int ``seed`` keeps one
-     generator for the batch, exactly as before.
+     generator for the whole batch.
 """
 from __future__ import annotations
 

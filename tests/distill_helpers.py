@@ -8,7 +8,7 @@ import json
 import os
 import tempfile
 
-HAND_WRITTEN = [  # GPT-Driver-style records (format of gpt_driver_format.md section 3)
+HAND_WRITTEN = [  # GPT-Driver-style records (docs/data_format.md, "Rendering the prompt and the answer")
     {"token": "a" * 32, "messages": [
         {"role": "system", "content": "\n**Autonomous Driving Planner**\nPlan a safe route.\n"},
         {"role": "user", "content": "\nPerception and Prediction:\n - car at (-14.26,8.85), moving to (-14.22,8.84).\n"
@@ -38,7 +38,7 @@ def write_jsonl(path: str, records) -> str:
 
 
 def _record(rng, i: int) -> dict:
-    """One GPT-Driver-style frame (gpt_driver_format.md section 3 layout, random plausible numbers)."""
+    """One GPT-Driver-style frame (the message layout of docs/data_format.md, random plausible numbers)."""
     f = lambda x: f"{x:.2f}"  # noqa: E731
     names = ["car", "truck", "pedestrian", "bicycle", "barrier"]
     objs = []

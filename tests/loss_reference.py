@@ -1,7 +1,8 @@
 """Naive references for the loss tests: Python float64 sums over the vocabulary, one token at a time.
 
-Written from the definitions in method.md (sections 1-2) with ``math`` only, independent of the
-tensor code under test (no torch.log_softmax, no F.kl_div). Slow by design: tiny shapes only.
+Written from the definitions in docs/method.md ("Generalized JSD (the GKD loss)" and "Sampled-token
+advantage (the RL baseline)") with ``math`` only, independent of the tensor code under test (no
+torch.log_softmax, no F.kl_div). Slow by design: tiny shapes only.
 Also a plain float64 torch cross-entropy used as an autograd gradient reference.
 """
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""FSDP2 training across ranks (benchmarks.md D1, D2), gloo on CPU.
+"""FSDP2 training across ranks (docs/benchmarks.md D1, D2), gloo on CPU.
 
 D1: ``torchrun --nproc_per_node 2`` vs one process on the same global batch (4 sequences, micro-batch
 1: accumulation 4 in one process, 2 per rank), 3 steps: parameters equal within 1e-6 for sft, gkd

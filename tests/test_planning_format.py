@@ -1,4 +1,5 @@
-"""Byte-exact GPT-Driver rendering against hand-written expected text (spec section 3)."""
+"""Byte-exact GPT-Driver rendering against hand-written expected text (docs/data_format.md, "Rendering the
+prompt and the answer")."""
 import numpy as np
 import pytest
 

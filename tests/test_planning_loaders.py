@@ -165,8 +165,8 @@ def test_eval_cli(tmp_path, ds, capsys):
 def test_generate_delegates_to_distill(monkeypatch):
     seen = {}
     fake = types.ModuleType("distill.evaluate")
-    fake.main = lambda args: seen.setdefault("args", args)
+    fake.main = lambda **options: seen.setdefault("options", options)
     monkeypatch.setitem(sys.modules, "distill.evaluate", fake)
     eval_script.main(["generate", "--checkpoint", "ck", "--data", "d", "--out", "o", "--limit", "3"])
-    a = seen["args"]
-    assert (a.checkpoint, a.data, a.split, a.out, a.max_new_tokens, a.limit) == ("ck", "d", "val", "o", 512, 3)
+    assert seen["options"] == {"checkpoint": "ck", "data": "d", "split": "val", "out": "o", "max_new_tokens": 512,
+                               "batch_size": 16, "limit": 3, "device": None}

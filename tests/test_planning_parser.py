@@ -1,4 +1,4 @@
-"""Strict and lenient trajectory parsing (spec section 4)."""
+"""Strict and lenient trajectory parsing (docs/data_format.md, "Parsing a model's answer")."""
 import numpy as np
 import pytest
 

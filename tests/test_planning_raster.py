@@ -1,6 +1,6 @@
-"""planning_eval.synthetic.rasterize (one masked byte write per run of occupied cells in a row) against the original
-implementation it replaced (per-window test + ``np.bitwise_or.at``), kept here as the reference:
-the packed grids must be byte-identical."""
+"""planning_eval.synthetic.rasterize (one masked byte write per run of occupied cells in a row) against a
+plain reference (a per-window inside test, bits set with ``np.bitwise_or.at``): the packed grids must be
+byte-identical."""
 import numpy as np
 
 from planning_eval.collision import GRID, RESOLUTION, _START
@@ -8,7 +8,7 @@ from planning_eval.synthetic import generate_frames, rasterize
 
 
 def rasterize_reference(frames, rows):
-    """The original ``rasterize`` (planning_eval commit b18ae45), unchanged but for its signature."""
+    """Reference rasteriser: each box tested on a window of cells, bits set one by one with ``np.bitwise_or.at``."""
     rows = np.asarray(rows)
     f = rows.size
     packed = np.zeros((2, f, 7, GRID, GRID // 8), np.uint8)

@@ -1,5 +1,5 @@
 """Reliability of what planning_eval loads and scores: the restricted unpickler (a malicious pickle is
-refused before it runs, real-shaped pickles load as before), inputs that must not be scored (wrong
+refused before it runs, pickles of the real layouts load), inputs that must not be scored (wrong
 shapes, unknown or duplicate keys, a NaN ground truth), non-finite predictions as format errors, and
 strict JSON out; ``eval.py score`` end to end on a table of bad inputs."""
 import collections

@@ -340,7 +340,7 @@ def _race_reference(logits, steps, generators, shared):
 
 
 def test_seed_int_and_list_draw_as_documented():
-    """An int seed draws (B, V) noise per step from one generator (unchanged behaviour); a list
+    """An int seed draws (B, V) noise per step from one generator; a list
     draws (V,) per row from each row's own generator."""
     model, B, steps = FixedLogits(LOGITS), 5, 4
     one = generate(model, [[0]] * B, max_new_tokens=steps, seed=3)
