@@ -1,9 +1,9 @@
-# The two commands of the README. Both install what they need on a fresh machine.
+# The README's two commands (mini, test) and lint; each installs what it needs on a fresh machine.
 PYTHON ?= python
 # The CPU build of torch lies on the local disk; a bare `pip install torch` would pull a CUDA build.
 TORCH_SPEC ?= torch==2.13.0
 
-.PHONY: install test mini smoke bench
+.PHONY: install test lint mini smoke bench
 
 install:
 	$(PYTHON) -m pip install -q $(TORCH_SPEC)
@@ -11,6 +11,10 @@ install:
 
 test: install
 	OMP_NUM_THREADS=2 $(PYTHON) -m pytest -q tests
+
+lint:
+	$(PYTHON) -m pip install -q ruff==0.17.7
+	$(PYTHON) -m ruff check .
 
 mini: install
 	OMP_NUM_THREADS=2 $(PYTHON) -m distill.pipeline --recipe mini --out runs/mini

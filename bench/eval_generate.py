@@ -31,15 +31,14 @@ import tempfile
 import time
 
 import torch
+from _common import print_figures, sync, synthetic_data_and_tokenizer  # also puts the repository root on sys.path
 
-from _common import print_figures, sync, synthetic_data_and_tokenizer  # noqa: E402  (puts the root on sys.path)
-
-import planning_eval  # noqa: E402
-from distill.data import render  # noqa: E402
-from distill.evaluate import generate_answers  # noqa: E402
-from distill.model import CausalLM, Qwen3Config  # noqa: E402
-from distill.tokenizer import eos_token_ids, load_tokenizer, model_vocab_size, pad_token_id, save_tokenizer  # noqa: E402
-from planning_eval.layout import split_file  # noqa: E402
+import planning_eval
+from distill.data import render
+from distill.evaluate import generate_answers
+from distill.model import CausalLM, Qwen3Config
+from distill.tokenizer import eos_token_ids, load_tokenizer, model_vocab_size, pad_token_id, save_tokenizer
+from planning_eval.layout import split_file
 
 TINY = dict(hidden_size=256, intermediate_size=768, num_hidden_layers=4, num_attention_heads=4,
             num_key_value_heads=2, head_dim=64, tie_word_embeddings=True)

@@ -54,8 +54,13 @@ def _make_step(kind: str, variant: str, n: int, v: int, h: int, chunk_size, seed
     import torch
     import torch.nn.functional as F
 
-    from losses import fused_linear_advantage, fused_linear_cross_entropy, fused_linear_jsd
-    from losses import generalized_jsd, sampled_token_advantage
+    from losses import (
+        fused_linear_advantage,
+        fused_linear_cross_entropy,
+        fused_linear_jsd,
+        generalized_jsd,
+        sampled_token_advantage,
+    )
 
     g = torch.Generator().manual_seed(seed)
     hs = torch.randn(n, h, generator=g) / h**0.5
@@ -153,8 +158,8 @@ def main(argv=None) -> dict:
                  ("ce", "ce", 2048, 32768, args.reps), ("L4", "jsd", 1024, 151936, 0)]
     targets = {} if args.quick else {"L2/L3": (0.15, 1.3), "L4": (0.2, None)}  # the targets' shapes only
     rows, figures = [], {"bench": "losses", "quick": args.quick, "hidden": h}
-    header = f"{'case':6} {'loss':9} {'tokens':>6} {'V':>7} {'chunk':>5} | {'plain MB':>9} {'fused MB':>9} {'ratio':>6} " \
-             f"{'target':>6} | {'plain s':>7} {'fused s':>7} {'ratio':>5} {'target':>6}"
+    header = f"{'case':6} {'loss':9} {'tokens':>6} {'V':>7} {'chunk':>5} | {'plain MB':>9} {'fused MB':>9} " \
+             f"{'ratio':>6} {'target':>6} | {'plain s':>7} {'fused s':>7} {'ratio':>5} {'target':>6}"
     for name, kind, n, v, reps in cases:
         chunk = args.chunk_size or default_chunk_size(v)
         common = [kind, str(n), str(v), str(h), str(chunk)]
@@ -166,7 +171,8 @@ def main(argv=None) -> dict:
         time_ratio = fused["time_s"] / plain["time_s"] if reps else None
         mem_t, time_t = targets.get(name, (None, None))
         rows.append(
-            f"{name:6} {kind:9} {n:>6} {v:>7} {chunk:>5} | {plain['peak_extra_mb']:>9.1f} {fused['peak_extra_mb']:>9.1f} "
+            f"{name:6} {kind:9} {n:>6} {v:>7} {chunk:>5} | "
+            f"{plain['peak_extra_mb']:>9.1f} {fused['peak_extra_mb']:>9.1f} "
             f"{mem_ratio:>6.3f} {('<=' + str(mem_t)) if mem_t else '-':>6} | "
             f"{plain['time_s'] or float('nan'):>7.2f} {fused['time_s'] or float('nan'):>7.2f} "
             f"{time_ratio or float('nan'):>5.2f} {('<=' + str(time_t)) if time_t else '-':>6}"
@@ -174,14 +180,15 @@ def main(argv=None) -> dict:
         key = name.split("/")[0] if name.startswith("L") else name
         figures[key] = {
             "loss": kind, "tokens": n, "vocab": v, "chunk_size": chunk,
-            "plain_peak_extra_mb": round(plain["peak_extra_mb"], 1), "fused_peak_extra_mb": round(fused["peak_extra_mb"], 1),
+            "plain_peak_extra_mb": round(plain["peak_extra_mb"], 1),
+            "fused_peak_extra_mb": round(fused["peak_extra_mb"], 1),
             "mem_ratio": round(mem_ratio, 4), "plain_s": plain["time_s"] and round(plain["time_s"], 3),
             "fused_s": fused["time_s"] and round(fused["time_s"], 3), "time_ratio": time_ratio and round(time_ratio, 3),
             "loss_rel_diff": abs(fused["loss"] - plain["loss"]) / abs(plain["loss"]),
         }
         figures["memory_method"], figures["threads"] = fused["method"], fused["threads"]
-    print(f"losses benchmark ({'quick' if args.quick else 'full'}), hidden {h}, fp32, torch threads {figures['threads']}, "
-          f"peak extra memory by {figures['memory_method']}")
+    print(f"losses benchmark ({'quick' if args.quick else 'full'}), hidden {h}, fp32, "
+          f"torch threads {figures['threads']}, peak extra memory by {figures['memory_method']}")
     print(header)
     print("-" * len(header))
     for row in rows:

@@ -40,7 +40,8 @@ def main() -> None:
     print("| E1 | value |")
     print("|---|---|")
     print(f"| frames | {a.frames} |")
-    print(f"| score() time, best of {a.repeats} (L2 + 2 occupancy grids + box overlap) | {t_score:.3f} s (target < 5 s) |")
+    print(f"| score() time, best of {a.repeats} (L2 + 2 occupancy grids + box overlap) "
+          f"| {t_score:.3f} s (target < 5 s) |")
     print(f"| generator: records + boxes | {a.frames / t_gen:,.0f} frames/s |")
     print(f"| generator: occupancy grids (7 steps x 2 styles) | {a.frames / t_grid:,.0f} frames/s |")
     print(f"| generator: total | {a.frames / (t_gen + t_grid):,.0f} frames/s |")

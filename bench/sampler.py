@@ -23,12 +23,11 @@ import json
 import time
 
 import torch
+from _common import print_figures, sync  # also puts the repository root on sys.path
 
-from _common import print_figures, sync  # noqa: E402  (also puts the repository root on sys.path)
-
-from distill.checkpoint_io import hf_name  # noqa: E402
-from distill.model import CausalLM, Qwen3Config  # noqa: E402
-from rollout import generate  # noqa: E402
+from distill.checkpoint_io import hf_name
+from distill.model import CausalLM, Qwen3Config
+from rollout import generate
 
 PRESETS = {
     "tiny": dict(vocab_size=8192, hidden_size=256, intermediate_size=768, num_hidden_layers=4,

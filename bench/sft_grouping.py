@@ -5,9 +5,9 @@
 Builds mini-recipe-like synthetic data (planning_eval.synthetic, ``--max-objects`` per scene), a
 tokenizer trained on it and a random tiny-teacher, then times ``--steps`` SFT steps of batch 8
 (one micro-batch, the mini recipe's layout) twice from the same start: plain shuffled batches, then
-length-grouped ones (distill/batcher.py rule 7): the same work (valid tokens) in fewer padded columns. The first step of each run warms up and is not
-counted. Prints the mean seconds per step, the padded tokens per step and the ratio, and last one
-JSON line.
+length-grouped ones (distill/batcher.py rule 7): the same work (valid tokens) in fewer padded columns.
+The first step of each run warms up and is not counted. Prints the mean seconds per step, the padded
+tokens per step and the ratio, and last one JSON line.
 """
 import argparse
 import dataclasses
@@ -17,7 +17,7 @@ import platform
 import statistics
 import tempfile
 
-import _common  # noqa: E402  (also puts the repository root on sys.path)
+import _common  # also puts the repository root on sys.path
 
 
 def main(argv=None):
@@ -57,7 +57,8 @@ def main(argv=None):
     speedup = rows[False]["t_step"] / rows[True]["t_step"]
     print(f"speed-up {speedup:.2f}x")
     print(json.dumps({"bench": "sft_grouping", "device": device, "steps": args.steps,
-                      "t_step_shuffled": round(rows[False]["t_step"], 4), "t_step_grouped": round(rows[True]["t_step"], 4),
+                      "t_step_shuffled": round(rows[False]["t_step"], 4),
+                      "t_step_grouped": round(rows[True]["t_step"], 4),
                       "tokens_shuffled": round(rows[False]["tokens"]), "tokens_grouped": round(rows[True]["tokens"]),
                       "speedup": round(speedup, 3)}))
 

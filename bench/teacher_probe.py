@@ -21,7 +21,7 @@ import platform
 import time
 from pathlib import Path
 
-import _common  # noqa: E402  (also puts the repository root on sys.path)
+import _common  # also puts the repository root on sys.path
 
 
 def main(argv=None):
@@ -44,8 +44,8 @@ def main(argv=None):
 
     import torch
 
-    from distill.model import CausalLM
     from distill.evaluate import evaluate_checkpoint
+    from distill.model import CausalLM
     from distill.pipeline import RECIPES, _checkpoints, _train_config, constant_velocity_metrics
     from distill.presets import model_preset
     from distill.tokenizer import model_vocab_size, save_tokenizer
@@ -106,7 +106,8 @@ def main(argv=None):
     for r in rows:
         print(f"| {r['name']} | {r['stp3']:.3f} | {r['uniad']:.3f} | "
               f"{' '.join(f'{x:.2f}' for x in r['l2_per_step'])} | {100 * r['format_error_rate']:.1f}% |")
-    print(json.dumps({"bench": "teacher_probe", "device": device, "numbers": args.numbers, "batch_size": recipe.batch_size,
+    print(json.dumps({"bench": "teacher_probe", "device": device, "numbers": args.numbers,
+                      "batch_size": recipe.batch_size,
                       "lr": cfg.train.lr,
                       "model": json.loads(args.model), "train": json.loads(args.train),
                       "params": model.num_parameters(), "steps": len(history), "t_train": round(t_train, 1),

@@ -17,7 +17,7 @@ import platform
 import statistics
 import tempfile
 
-import _common  # noqa: E402  (also puts the repository root on sys.path)
+import _common  # also puts the repository root on sys.path
 
 
 def main(argv=None):

@@ -109,7 +109,8 @@ def set_rng_state(state: dict) -> None:
 
 def atomic_write_text(path: str, text: str) -> None:
     """Write ``text`` to a temp file beside ``path``, then os.replace it into place (mode per umask)."""
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), prefix="." + os.path.basename(path) + ".tmp-")
+    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)),
+                               prefix="." + os.path.basename(path) + ".tmp-")
     try:
         with os.fdopen(fd, "w") as f:
             f.write(text)

@@ -23,7 +23,14 @@ from __future__ import annotations
 import dataclasses
 
 from distill.config import (
-    CheckpointConfig, DataConfig, GKDConfig, LogConfig, ModelConfig, RLConfig, RunConfig, SamplingConfig,
+    CheckpointConfig,
+    DataConfig,
+    GKDConfig,
+    LogConfig,
+    ModelConfig,
+    RLConfig,
+    RunConfig,
+    SamplingConfig,
     TrainConfig,
 )
 from distill.qwen3_config import Qwen3Config

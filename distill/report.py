@@ -63,11 +63,13 @@ def findings(rows: dict) -> list[str]:
                    + (f" (RL / GKD = {r / g:.2f}x)." if g > 0 else "."))
     if l2.get("gkd") is not None and l2.get("teacher") is not None:
         out.append(f"Gap to the teacher: GKD {100 * (l2['gkd'] - l2['teacher']) / l2['teacher']:+.0f}% L2"
-                   + (f", RL {100 * (l2['rl'] - l2['teacher']) / l2['teacher']:+.0f}%" if l2.get("rl") is not None else "")
+                   + (f", RL {100 * (l2['rl'] - l2['teacher']) / l2['teacher']:+.0f}%"
+                      if l2.get("rl") is not None else "")
                    + (f", SFT student {100 * (l2['sft_student'] - l2['teacher']) / l2['teacher']:+.0f}%"
                       if l2.get("sft_student") is not None else "") + ".")
     if l2.get("student_init") is not None:
-        moved = [f"{_TITLES[k]} {v:.3f} m" for k, v in l2.items() if k in ("gkd", "rl", "sft_student") and v is not None]
+        moved = [f"{_TITLES[k]} {v:.3f} m" for k, v in l2.items()
+                 if k in ("gkd", "rl", "sft_student") and v is not None]
         out.append(f"Starting point: {desc('student_init')}; after training: " + ", ".join(moved) + ".")
     elif "student_init" in rows:
         out.append(f"Starting point: {desc('student_init')} (no frame parsed).")
@@ -88,9 +90,8 @@ def _figures(out: Path, sweeps: dict) -> tuple[list[str], str | None]:
         from matplotlib.figure import Figure
     except ImportError:
         return [], "matplotlib is not installed (pip install -e '.[plot]'): figures skipped"
-    from planning_eval import load_info, load_messages
+    from planning_eval import layout, load_info, load_messages
     from planning_eval.figures import pick_frame, plot_frame
-    from planning_eval import layout
     from planning_eval.loaders import load_predictions
 
     made = []

@@ -21,8 +21,8 @@ import torch
 
 from distill.chat import check_student_template, set_chat_template, template_kind
 from distill.config import RunConfig
-from distill.methods import method
 from distill.data import read_messages
+from distill.methods import method
 from distill.model import CausalLM
 from distill.presets import MODEL_PRESETS, model_preset
 from distill.tokenizer import check_same_tokenizer, load_tokenizer, model_vocab_size, train_tokenizer

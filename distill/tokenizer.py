@@ -1,8 +1,8 @@
 """A small Qwen-style byte-level BPE for models built from a preset, and tokenizer loading.
 
 ``train_tokenizer(texts, vocab_size)`` trains, with the ``tokenizers`` library:
-  1. NFC normalisation and Qwen2/3's pre-tokenizer regex (letters, single digits ``\\p{N}``, punctuation runs, newlines),
-     so every digit is its own token (``numbers="digits"``), or the same regex with a number cut into its
+  1. NFC normalisation and Qwen2/3's pre-tokenizer regex (letters, single digits ``\\p{N}``, punctuation runs,
+     newlines), so every digit is its own token (``numbers="digits"``), or the same regex with a number cut into its
      integer digits and its point with two decimals (``numbers="decimal"``: ``12`` ``.48``, each of which BPE
      can merge into one token; the miniature's choice, see distill/pipeline.py), then byte-level mapping (no
      unknown characters);

@@ -46,9 +46,18 @@ import losses
 import rollout
 from distill import distributed as dd
 from distill.batcher import Batcher, Row, derive_seed
-from distill.checkpoint import (STATE_FILE, atomic_write_text, latest_checkpoint, load_run_config,
-                                load_trainer_state, read_generation_config, rng_state, save_checkpoint,
-                                set_rng_state, write_run_config)
+from distill.checkpoint import (
+    STATE_FILE,
+    atomic_write_text,
+    latest_checkpoint,
+    load_run_config,
+    load_trainer_state,
+    read_generation_config,
+    rng_state,
+    save_checkpoint,
+    set_rng_state,
+    write_run_config,
+)
 from distill.config import RunConfig, config_diff, format_config
 from distill.data import Example, collate, load_examples
 from distill.methods import LossInputs, Method, method
@@ -315,7 +324,8 @@ def micro_batches(run: Run, mbs: list[list[Row]], sampled: dict) -> list[MicroBa
         supervised = comp if run.cfg.train.completion_only_loss else attn  # attn: every token after the first
         dev = run.d.device
         out.append(MicroBatch(tokens=tokens.to(dev), attn=attn.to(dev), mask=supervised[:, 1:].to(dev),
-                              sampler_logprobs=lp[:, 1:].to(dev), on_policy=torch.tensor([r.on_policy for r in mb]).to(dev)))
+                              sampler_logprobs=lp[:, 1:].to(dev),
+                              on_policy=torch.tensor([r.on_policy for r in mb]).to(dev)))
     return out
 
 

@@ -61,7 +61,8 @@ def check_mask(mask, lead_shape: torch.Size, name: str = "mask") -> None:
     if mask.dtype != torch.bool:
         raise ValueError(f"{name}: expected a bool tensor, got dtype {mask.dtype}")
     if mask.shape != lead_shape:
-        raise ValueError(f"{name}: expected shape {tuple(lead_shape)} (the logits' leading shape), got {tuple(mask.shape)}")
+        raise ValueError(f"{name}: expected shape {tuple(lead_shape)} (the logits' leading shape), "
+                         f"got {tuple(mask.shape)}")
 
 
 def check_weights(weights, lead_shape: torch.Size, name: str = "weights") -> None:

@@ -27,8 +27,15 @@ import math
 
 import torch
 
-from ._checks import (check_beta, check_logit_pair, check_mask, check_num_tokens, check_temperature, check_weights,
-                      compute_dtype)
+from ._checks import (
+    check_beta,
+    check_logit_pair,
+    check_mask,
+    check_num_tokens,
+    check_temperature,
+    check_weights,
+    compute_dtype,
+)
 from ._rows import denominator, valid_rows, valid_weights
 
 

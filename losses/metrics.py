@@ -16,8 +16,15 @@ from __future__ import annotations
 
 import torch
 
-from ._checks import check_logit_pair, check_mask, check_temperature, check_tensor, check_token_ids, compute_dtype
-from ._checks import check_token_range
+from ._checks import (
+    check_logit_pair,
+    check_mask,
+    check_temperature,
+    check_tensor,
+    check_token_ids,
+    check_token_range,
+    compute_dtype,
+)
 from ._rows import valid_ids, valid_rows
 from .jsd import scaled_log_softmax
 

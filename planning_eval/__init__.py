@@ -30,7 +30,8 @@ from .prompt import (
 
 __all__ = [
     "DataFormatError", "GroundTruth", "META_ACTIONS", "SYSTEM_MESSAGE", "UnsafePickleError", "load_ground_truth",
-    "load_info", "load_messages", "load_pickle", "load_predictions", "load_split", "meta_action", "notable_objects", "parse_answers",
+    "load_info", "load_messages", "load_pickle", "load_predictions", "load_split", "meta_action", "notable_objects",
+    "parse_answers",
     "parse_trajectory", "parse_trajectory_lenient", "render_assistant_message", "render_messages",
     "render_user_message", "write_predictions",
 ]

@@ -30,7 +30,8 @@ def ground_truth(record: dict) -> np.ndarray:
     return np.asarray(record["gt_ego_fut_trajs"], np.float64)[1:7].copy()
 
 
-BASELINES = {"constant_velocity": constant_velocity, "constant_acceleration": constant_acceleration, "ground_truth": ground_truth}
+BASELINES = {"constant_velocity": constant_velocity, "constant_acceleration": constant_acceleration,
+             "ground_truth": ground_truth}
 
 
 def predict(name: str, records: dict, tokens=None) -> dict:

@@ -87,8 +87,8 @@ def ego_boxes(traj: np.ndarray) -> np.ndarray:
     cx = traj[..., 0] - np.sin(yaw) * EGO_FORWARD_SHIFT
     cy = traj[..., 1] + np.cos(yaw) * EGO_FORWARD_SHIFT
     w = np.full_like(cx, EGO_WIDTH)
-    l = np.full_like(cx, EGO_LENGTH)
-    return np.stack([cx, cy, w, l, yaw], axis=-1)
+    length = np.full_like(cx, EGO_LENGTH)
+    return np.stack([cx, cy, w, length, yaw], axis=-1)
 
 
 def box_corners(boxes: np.ndarray) -> np.ndarray:

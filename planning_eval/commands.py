@@ -19,7 +19,15 @@ from pathlib import Path
 
 from . import baselines, layout
 from .figures import pick_frame, plot_frame
-from .loaders import boxes_from_record, load_ground_truth, load_info, load_predictions, load_split, stack_boxes, write_json
+from .loaders import (
+    boxes_from_record,
+    load_ground_truth,
+    load_info,
+    load_predictions,
+    load_split,
+    stack_boxes,
+    write_json,
+)
 from .metrics import format_table, score
 
 __all__ = ["score_command", "compare_command", "figure_command"]

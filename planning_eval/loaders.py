@@ -310,7 +310,8 @@ def load_messages(path) -> list[dict]:
             try:
                 line = raw.decode("utf-8")
             except UnicodeDecodeError as e:
-                raise DataFormatError(f"{where}: not UTF-8 text (byte {e.start}: {raw[e.start:e.start + 1]!r})") from None
+                raise DataFormatError(
+                    f"{where}: not UTF-8 text (byte {e.start}: {raw[e.start:e.start + 1]!r})") from None
             if not line.strip():
                 continue
             try:
@@ -323,7 +324,8 @@ def load_messages(path) -> list[dict]:
             if not isinstance(msgs, list) or not msgs:
                 raise DataFormatError(f"{where}: field 'messages' must be a non-empty list")
             for k, m in enumerate(msgs):
-                if not isinstance(m, dict) or not isinstance(m.get("role"), str) or not isinstance(m.get("content"), str):
+                if (not isinstance(m, dict) or not isinstance(m.get("role"), str)
+                        or not isinstance(m.get("content"), str)):
                     raise DataFormatError(f"{where}: field 'messages[{k}]' needs string 'role' and 'content'")
             token = obj.get("token")
             if token is not None and not isinstance(token, str):
@@ -410,7 +412,8 @@ def write_predictions(path, predictions) -> None:
 
     Each array must be one of ``PREDICTION_SHAPES`` (``as_trajectory``); it is written as (6,2) float64.
     """
-    write_pickle(path, {t: as_trajectory(p, where=f"{path}: token {t}") for t, p in predictions.items() if p is not None})
+    write_pickle(path, {t: as_trajectory(p, where=f"{path}: token {t}")
+                        for t, p in predictions.items() if p is not None})
 
 
 # ----------------------------------------------------------------------------- ground truth
@@ -522,7 +525,8 @@ def load_ground_truth(gt_dir, tokens=None, *, segmentation: bool = True) -> Grou
     if boxes_path.is_file():
         table = load_pickle(boxes_path)
         if not isinstance(table, dict):
-            raise DataFormatError(f"{boxes_path}: expected a dict token -> {{'boxes', 'valid'}}, got {type(table).__name__}")
+            raise DataFormatError(
+                f"{boxes_path}: expected a dict token -> {{'boxes', 'valid'}}, got {type(table).__name__}")
         gt.boxes, gt.box_valid = stack_boxes([_box_entry(table, boxes_path, t) for t in tokens])
     return gt
 
@@ -535,9 +539,11 @@ def _box_entry(table: dict, path, tok):
         raise DataFormatError(f"{path}: token {tok}: expected a dict with 'boxes' and 'valid', got {type(e).__name__}")
     boxes, valid = np.asarray(e.get("boxes")), np.asarray(e.get("valid"))
     if boxes.ndim != 3 or boxes.shape[0] != 6 or boxes.shape[2] != 5 or valid.shape != boxes.shape[:2]:
-        raise DataFormatError(f"{path}: token {tok}: field 'boxes' must be (6,M,5) with 'valid' (6,M), got {boxes.shape} / {valid.shape}")
+        raise DataFormatError(f"{path}: token {tok}: field 'boxes' must be (6,M,5) with 'valid' (6,M), "
+                              f"got {boxes.shape} / {valid.shape}")
     if boxes.dtype.kind not in "iuf" or valid.dtype.kind not in "biu":
-        raise DataFormatError(f"{path}: token {tok}: fields 'boxes' / 'valid' must be numbers, got dtype {boxes.dtype} / {valid.dtype}")
+        raise DataFormatError(f"{path}: token {tok}: fields 'boxes' / 'valid' must be numbers, "
+                              f"got dtype {boxes.dtype} / {valid.dtype}")
     if not np.isfinite(boxes[valid.astype(bool)]).all():
         raise DataFormatError(f"{path}: token {tok}: field 'boxes' holds a NaN or inf on a valid step")
     return boxes, valid

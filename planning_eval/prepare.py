@@ -16,8 +16,8 @@ Output ``OUT``, the layout ``planning_eval.synthetic`` writes:
    (``loaders.boxes_from_record``), for the box-overlap collision check.
 
 Checks. Fatal (``DataFormatError`` naming the file, token and field; ``FileNotFoundError`` naming a
-missing input file): a malformed record (``loaders.validate_record``; every record of the info pickle is checked), a token
-of split.json missing from the info pickle, a split listing a token twice, a record the renderer
+missing input file): a malformed record (``loaders.validate_record``; every record of the info pickle is
+checked), a token of split.json missing from the info pickle, a split listing a token twice, a record the renderer
 cannot render (the undefined meta action), a val token missing from a ground-truth file or stored
 with a bad shape or a NaN / inf (``loaders.load_ground_truth``), a pickle that refers to anything but
 numpy arrays and builtin containers (``loaders.UnsafePickleError``: every pickle is read with the
@@ -25,7 +25,8 @@ restricted ``loaders.load_pickle``, nothing in it runs); ``OUT`` equal to ``DIR`
 own fine-tuning file is also called train.json). Reported, not fatal ("format problems"): a
 rendered answer the strict parser does not read back to the record's future within the printed
 rounding, a val frame whose ``gt_traj.pkl`` future differs from its record's by more than 1 mm or
-whose ``gt_traj_mask.pkl`` masks a step, split counts other than GPT-Driver's (23,388 train, 5,119 val, 6,019 val_all: a loud warning).
+whose ``gt_traj_mask.pkl`` masks a step, split counts other than GPT-Driver's (23,388 train, 5,119 val,
+6,019 val_all: a loud warning).
 With ``messages=FILE`` (GPT-Driver's own fine-tuning JSONL) its lines are compared with the rendered
 messages and the differences counted, the first one shown (never fatal).
 
@@ -316,7 +317,8 @@ def prepare(gpt_driver_dir, out_dir, *, gt_dir=None, messages=None, copy: bool =
 
 def format_summary(s: dict) -> str:
     """The summary dict of ``prepare`` as a short plain-text table."""
-    lines = [f"prepared {s['out_dir']} (ground truth from {s['gt_source']})", f"{'split':<10} {'frames':>7} {'expected':>9}"]
+    lines = [f"prepared {s['out_dir']} (ground truth from {s['gt_source']})",
+             f"{'split':<10} {'frames':>7} {'expected':>9}"]
     for name, n in s["frames"].items():
         exp = s["expected"].get(name)
         flag = "" if exp is None or exp == n else "  <-- differs"

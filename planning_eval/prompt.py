@@ -200,13 +200,14 @@ def notable_objects(record: dict) -> list[tuple[str, float, float, int]]:
     boxes = _arr(record, "gt_boxes")
     out = []
     for i, name, points, valid in object_tracks(record):
-        w, l = boxes[i, 3], boxes[i, 4]
+        w, length = boxes[i, 3], boxes[i, 4]
         for t in range(7):
             if not valid[t]:
                 continue
             dx = abs(ego[t, 0] - points[t, 0])
             dy = points[t, 1] - ego[t, 1]
-            if dx < EGO_HALF_WIDTH + w / 2 + LATERAL_MARGIN and dy > 0 and dy < EGO_HALF_LENGTH + l / 2 + LONGITUDINAL_MARGIN:
+            if (dx < EGO_HALF_WIDTH + w / 2 + LATERAL_MARGIN and dy > 0
+                    and dy < EGO_HALF_LENGTH + length / 2 + LONGITUDINAL_MARGIN):
                 out.append((name, points[0, 0], points[0, 1], t))
                 break
     return out
@@ -218,7 +219,8 @@ def meta_action(record: dict) -> str:
     fut_diff = _arr(record, "gt_ego_fut_diff")
     fut = _arr(record, "gt_ego_fut_trajs")
     if fut_diff.shape != (6, 2) or fut.shape != (7, 2):
-        raise ValueError(f"gt_ego_fut_diff / gt_ego_fut_trajs must be (6,2) / (7,2), got {fut_diff.shape} / {fut.shape}")
+        raise ValueError(f"gt_ego_fut_diff / gt_ego_fut_trajs must be (6,2) / (7,2), "
+                         f"got {fut_diff.shape} / {fut.shape}")
     cur = np.linalg.norm(his_diff, axis=1)[-1]  # row norms, as the original computes them
     end = np.linalg.norm(fut_diff, axis=1)[-1]
     if cur < SPEED_EPS and end < SPEED_EPS:
@@ -252,7 +254,8 @@ def render_assistant_message(record: dict) -> str:
     for name, x, y, t in flagged:
         lines += [
             f" - Notable Objects from Perception: {name} at {_pair(x, y)}",
-            f"   Potential Effects from Prediction: within the safe zone of the ego-vehicle at the {t * 0.5}-second timestep",
+            f"   Potential Effects from Prediction: within the safe zone of the ego-vehicle "
+            f"at the {t * 0.5}-second timestep",
         ]
     lines.append(f"Meta Action: {meta_action(record)}")
     lines.append("Trajectory:")

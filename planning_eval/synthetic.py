@@ -46,7 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .collision import GRID, RESOLUTION, _START, ego_boxes, footprint_cells, rectangles_overlap
+from .collision import _START, GRID, RESOLUTION, ego_boxes, footprint_cells, rectangles_overlap
 from .layout import gt_dir, info_file, split_file, splits_file
 from .loaders import GroundTruth, write_json, write_jsonl, write_pickle
 from .prompt import render_messages
@@ -188,7 +188,9 @@ def _objects(rng, f: int, m: int, v0, s_ego):
     wlh = np.maximum(mean + std * rng.normal(size=(f, m, 3)), 0.3 * mean)
 
     R = {name: role == i for i, name in enumerate(ROLES)}
-    uni = lambda lo, hi: rng.uniform(lo, hi, (f, m))  # noqa: E731
+    def uni(lo, hi):
+        return rng.uniform(lo, hi, (f, m))
+
     side = np.where(rng.random((f, m)) < 0.65, 1.0, -1.0)
     x = np.zeros((f, m))
     y = uni(-30.0, 42.0)
@@ -430,7 +432,8 @@ def write_dataset(out_dir, num_train: int, num_val: int, seed: int, num_test: in
     write_json(splits_file(out), split)
     for name in ("train", "val", "test"):
         if name in split:
-            write_jsonl(split_file(out, name), ({"token": t, "messages": render_messages(frames.records[t])} for t in split[name]))
+            write_jsonl(split_file(out, name),
+                        ({"token": t, "messages": render_messages(frames.records[t])} for t in split[name]))
     _write_gt(gt_dir(out, "val"), frames, np.arange(num_train, num_train + num_val))
     if num_test:
         _write_gt(gt_dir(out, "test"), frames, np.arange(num_train + num_val, len(toks)))

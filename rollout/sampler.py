@@ -23,8 +23,8 @@ The forward contract a model must satisfy ("any model" works if it has these):
     its post-RoPE k, v (B, Hkv, t, D) and attends q (B, Hq, t, D) over keys/values (B, Hkv, S', D)
     with the bool mask (B, 1, t, S') (True = attend; pad keys and future slots are False). The
     model keeps no state between calls; per-rollout derived data may go in ``cache.scratch``
-    (a dict living as long as the cache, i.e. one ``generate`` call). For ``cuda_graph=True`` the forward must also be capturable: no
-    host synchronisation, and read the cache only through ``cache.update``.
+    (a dict living as long as the cache, i.e. one ``generate`` call). For ``cuda_graph=True`` the forward must
+    also be capturable: no host synchronisation, and read the cache only through ``cache.update``.
     ``distill.model.CausalLM`` implements this (``forward_cached`` goes through ``model(...)``).
 Finished rows keep being computed (static batch) but their tokens are forced to pad and their
 outputs ignored; every decode slot is a valid key, which no real token of that row ever sees

@@ -16,14 +16,16 @@ HAND_WRITTEN = [  # GPT-Driver-style records (docs/data_format.md, "Rendering th
         {"role": "assistant", "content": "Thoughts:\n - Notable Objects from Perception: None\n"
                                          "   Potential Effects from Prediction: None\n"
                                          "Meta Action: MOVE FORWARD WITH A CONSTANT SPEED\nTrajectory:\n"
-                                         "[(0.01,0.74), (0.03,1.58), (0.04,2.50), (0.06,3.54), (0.08,4.91), (0.10,6.31)]"}]},
+                                         "[(0.01,0.74), (0.03,1.58), (0.04,2.50), "
+                                         "(0.06,3.54), (0.08,4.91), (0.10,6.31)]"}]},
     {"token": "b" * 32, "messages": [
         {"role": "system", "content": "\n**Autonomous Driving Planner**\nPlan a safe route.\n"},
         {"role": "user", "content": "\nPerception and Prediction:\nEgo-States:\n - Velocity (vx,vy): (0.00,0.00)\n"
                                     "Mission Goal: LEFT\n"},
         {"role": "assistant", "content": "Thoughts:\n - Notable Objects from Perception: None\n"
                                          "   Potential Effects from Prediction: None\nMeta Action: STOP\nTrajectory:\n"
-                                         "[(0.00,0.00), (0.00,0.00), (0.00,0.00), (0.00,0.00), (0.00,0.00), (-0.00,0.00)]"}]},
+                                         "[(0.00,0.00), (0.00,0.00), (0.00,0.00), "
+                                         "(0.00,0.00), (0.00,0.00), (-0.00,0.00)]"}]},
 ]
 
 
@@ -39,7 +41,9 @@ def write_jsonl(path: str, records) -> str:
 
 def _record(rng, i: int) -> dict:
     """One GPT-Driver-style frame (the message layout of docs/data_format.md, random plausible numbers)."""
-    f = lambda x: f"{x:.2f}"  # noqa: E731
+    def f(x):
+        return f"{x:.2f}"
+
     names = ["car", "truck", "pedestrian", "bicycle", "barrier"]
     objs = []
     for _ in range(int(rng.integers(0, 3))):

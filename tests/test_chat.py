@@ -105,7 +105,9 @@ def test_qwen3_nothink_ids_of_a_gpt_driver_example(tmp_path, tok):
     assert template_kind(tok) == "qwen3_nothink"  # the default of train_tokenizer
     ex, = load_examples(write_jsonl(str(tmp_path / "train.json"), [record()]), tok, max_prompt_tokens=4096,
                         max_answer_tokens=512)
-    expected = lambda text: tok(text, add_special_tokens=False)["input_ids"]  # noqa: E731
+    def expected(text):
+        return tok(text, add_special_tokens=False)["input_ids"]
+
     assert list(ex.prompt_ids) == expected(EXPECTED_PROMPT)
     assert list(ex.answer_ids) == expected(EXPECTED_ANSWER)
     assert tok.decode(ex.prompt_ids) == EXPECTED_PROMPT and tok.decode(ex.answer_ids) == EXPECTED_ANSWER

@@ -1,10 +1,8 @@
 """distill.digits: each trajectory digit's teacher-forced loss, attributed by character."""
 import math
 import os
-import sys
 
-sys.path.insert(0, os.path.dirname(__file__))
-from distill_helpers import fixture_data, reference_nll, sft_teacher  # noqa: E402
+from distill_helpers import fixture_data, reference_nll, sft_teacher
 
 
 def test_char_classes_name_waypoint_coordinate_and_digit():
@@ -32,7 +30,8 @@ def test_digit_losses_split_the_answer_loss_exactly():
     model, tok = CausalLM.from_pretrained(ckpt).eval(), load_tokenizer(ckpt)
     examples = load_examples(os.path.join(data, "val.json"), tok, max_prompt_tokens=4096, max_answer_tokens=4096)[:4]
     r = digit_losses(model, tok, examples, batch_size=3)
-    assert r["count"][:, :, 1].sum() == r["count"][:, :, 2].sum() == 12 * len(examples)  # one tenths digit per coordinate
+    # one tenths digit per coordinate
+    assert r["count"][:, :, 1].sum() == r["count"][:, :, 2].sum() == 12 * len(examples)
     ref, n = 0.0, 0
     for e in examples:  # each example alone, float64 log-softmax
         nll = reference_nll(model, e)[len(e.prompt_ids) - 1:]

@@ -17,8 +17,7 @@ import tempfile
 
 import pytest
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from distill_helpers import fixture_data, sft_teacher, tiny_cfg  # noqa: E402
+from distill_helpers import fixture_data, sft_teacher, tiny_cfg
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 METHODS = ("sft", "gkd", "rl")

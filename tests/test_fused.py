@@ -99,7 +99,10 @@ def test_bf16_inputs(which):
         assert (g16.float() - g32).abs().max() <= 3e-2 * g32.abs().max()
     # the plain path on bf16 logits (bf16 matmul, fp32 softmax) agrees closer still
     zs, zt = hs.bfloat16() @ ws.bfloat16().T, ht.bfloat16() @ wt.bfloat16().T
-    plain = generalized_jsd(zs, zt, mask) if which == "jsd" else sampled_token_advantage(zs, zt, y, mask, temperature=0.7)
+    if which == "jsd":
+        plain = generalized_jsd(zs, zt, mask)
+    else:
+        plain = sampled_token_advantage(zs, zt, y, mask, temperature=0.7)
     torch.testing.assert_close(loss16, plain, rtol=1e-5, atol=1e-6)
 
 
@@ -107,7 +110,9 @@ def test_bf16_inputs(which):
 def test_gradcheck_fused_jsd(beta):
     hs, ws, ht, wt, y, mask = _inputs(seed=4, dtype=torch.float64)
     h, w = hs[:2, :4].clone().requires_grad_(True), ws[:9].clone().requires_grad_(True)
-    fn = lambda a, b: fused_linear_jsd(a, b, ht[:2, :4], wt[:9], mask[:2, :4], beta=beta, temperature=2.0, chunk_size=3)
+    def fn(a, b):
+        return fused_linear_jsd(a, b, ht[:2, :4], wt[:9], mask[:2, :4], beta=beta, temperature=2.0, chunk_size=3)
+
     assert torch.autograd.gradcheck(fn, (h, w))
 
 

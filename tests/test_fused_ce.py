@@ -43,7 +43,9 @@ def test_fused_ce_equals_plain(chunk_size, three_d, masked):
 def test_gradcheck():
     hidden, weight, targets, mask = _inputs(seed=2, dtype=torch.float64)
     h, w = hidden[:2, :4].clone().requires_grad_(True), weight[:9].clone().requires_grad_(True)
-    fn = lambda a, b: fused_linear_cross_entropy(a, b, targets[:2, :4] % 9, mask[:2, :4], chunk_size=3)
+    def fn(a, b):
+        return fused_linear_cross_entropy(a, b, targets[:2, :4] % 9, mask[:2, :4], chunk_size=3)
+
     assert torch.autograd.gradcheck(fn, (h, w))
 
 

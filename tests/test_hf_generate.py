@@ -46,9 +46,9 @@ def test_hf_generate_stops_at_the_first_im_end_like_rollout(tmp_path, tok):
     assert config["eos_token_id"] == im_end and config["pad_token_id"] == endoftext
     with open(tmp_path / "generation_config.json") as f:
         gen = json.load(f)
-    assert gen == {"do_sample": True, "eos_token_id": [im_end, endoftext], "max_new_tokens": run.sampling.max_new_tokens,
-                   "pad_token_id": endoftext, "temperature": run.sampling.temperature, "top_k": run.sampling.top_k,
-                   "top_p": run.sampling.top_p}
+    assert gen == {"do_sample": True, "eos_token_id": [im_end, endoftext],
+                   "max_new_tokens": run.sampling.max_new_tokens, "pad_token_id": endoftext,
+                   "temperature": run.sampling.temperature, "top_k": run.sampling.top_k, "top_p": run.sampling.top_p}
 
     hf = transformers.AutoModelForCausalLM.from_pretrained(str(tmp_path), dtype=torch.float32).eval()
     assert list(hf.generation_config.eos_token_id) == [im_end, endoftext]

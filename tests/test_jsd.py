@@ -119,7 +119,8 @@ def test_micro_batch_gradients_sum_to_full_batch(beta):
     torch.testing.assert_close(split.grad, full.grad, rtol=1e-12, atol=1e-15)
     # without the global count each micro-batch would be its own mean: a different gradient
     legacy = generalized_jsd(zs[:1], zt[:1], mask[:1], beta=beta)
-    assert abs(legacy.item() * 5 / n - generalized_jsd(zs[:1], zt[:1], mask[:1], beta=beta, num_tokens=n).item()) < 1e-12
+    counted = generalized_jsd(zs[:1], zt[:1], mask[:1], beta=beta, num_tokens=n)
+    assert abs(legacy.item() * 5 / n - counted.item()) < 1e-12
 
 
 @pytest.mark.parametrize("num_tokens", [None, 4])

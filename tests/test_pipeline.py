@@ -1,11 +1,7 @@
 """distill.pipeline (the main job) on the smoke recipe, and the paper-scale dry run."""
 import json
-import os
-import sys
 
 import pytest
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 @pytest.fixture(scope="module")
@@ -128,7 +124,6 @@ def test_stop_after_and_unknown_stage(tmp_path):
 
 
 def test_dry_run_of_the_paper_presets(capsys):
-    sys.path.insert(0, ROOT)
     import train as train_script
 
     est = train_script.main(["--method", "gkd", "--config", "paper", "--model", "qwen3-1.7b",
@@ -152,7 +147,6 @@ def test_eval_generate_and_score_cli_on_a_trained_checkpoint(smoke_run, tmp_path
     """``eval.py generate`` (through distill.evaluate and rollout) then ``eval.py score`` on its pickle."""
     import pickle
 
-    sys.path.insert(0, ROOT)
     import eval as eval_script
 
     out, _, _ = smoke_run

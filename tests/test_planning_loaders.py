@@ -4,14 +4,12 @@ import json
 import pickle
 import sys
 import types
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # eval.py is a script at the root
-import eval as eval_script  # noqa: E402
-from planning_eval import (  # noqa: E402
+import eval as eval_script
+from planning_eval import (
     DataFormatError,
     load_ground_truth,
     load_info,
@@ -20,7 +18,7 @@ from planning_eval import (  # noqa: E402
     load_split,
     render_messages,
 )
-from planning_eval.synthetic import write_dataset  # noqa: E402
+from planning_eval.synthetic import write_dataset
 
 
 @pytest.fixture(scope="module")
@@ -80,7 +78,8 @@ def _bad_info(tmp_path, ds, mutate):
     (lambda r: r.pop("gt_ego_fut_diff"), "gt_ego_fut_diff"),
     (lambda r: r.__setitem__("gt_ego_his_trajs", np.zeros((4, 2), np.float32)), "gt_ego_his_trajs"),
     (lambda r: r.__setitem__("gt_boxes", np.zeros((len(r["gt_names"]), 5), np.float32)), "gt_boxes"),
-    (lambda r: r.__setitem__("gt_agent_fut_masks", np.zeros((len(r["gt_names"]) + 1, 6), np.float32)), "gt_agent_fut_masks"),
+    (lambda r: r.__setitem__("gt_agent_fut_masks", np.zeros((len(r["gt_names"]) + 1, 6), np.float32)),
+     "gt_agent_fut_masks"),
     (lambda r: r.__setitem__("gt_ego_lcf_feat", np.full(9, np.nan, np.float32)), "gt_ego_lcf_feat"),
 ])
 def test_bad_record_names_token_and_field(tmp_path, ds, mutate, field):
@@ -116,7 +115,8 @@ def test_predictions_keys_and_shapes(tmp_path):
     for k in "abc":
         np.testing.assert_array_equal(out[k], six)
     pickle.dump({"x": np.zeros((5, 2))}, open(p, "wb"))
-    with pytest.raises(DataFormatError, match=r"pred.pkl: wrong prediction shape for 1 key\(s\).*'x' \(shape \(5, 2\)\)"):
+    with pytest.raises(DataFormatError,
+                       match=r"pred.pkl: wrong prediction shape for 1 key\(s\).*'x' \(shape \(5, 2\)\)"):
         load_predictions(p)
 
 
@@ -151,7 +151,8 @@ def test_eval_cli(tmp_path, ds, capsys):
     records = load_info(ds / "cached_nuscenes_info.pkl")
     split = load_split(ds / "split.json")
     pred = tmp_path / "cv.pkl"
-    pickle.dump({t + "_trajectory": records[t]["gt_ego_fut_trajs"][1:] + 1.0 for t in split["val"][:4]}, open(pred, "wb"))
+    pickle.dump({t + "_trajectory": records[t]["gt_ego_fut_trajs"][1:] + 1.0 for t in split["val"][:4]},
+                open(pred, "wb"))
     m = eval_script.main(["score", "--pred", str(pred), "--gt", str(ds / "gt"), "--out", str(out)])
     assert m["format_errors"] == 1 and m["l2_per_step"] == pytest.approx([np.sqrt(2)] * 6)
     rows = eval_script.main(["compare", "--pred", f"a={pred}", "--pred", f"b={pred}", "--data", str(ds)])

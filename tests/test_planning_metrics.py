@@ -26,7 +26,9 @@ def gt_dir(tmp_path, trajs, veh_cells=(), vp_cells=(), seven=True):
     toks = [f"{i:032x}" for i in range(n)]
     d = tmp_path / "gt"
     d.mkdir()
-    dump = lambda name, obj: pickle.dump(obj, open(d / name, "wb"))  # noqa: E731
+    def dump(name, obj):
+        pickle.dump(obj, open(d / name, "wb"))
+
     dump("gt_traj.pkl", {t: np.asarray(trajs[i], np.float32)[None] for i, t in enumerate(toks)})
     dump("gt_traj_mask.pkl", {t: np.ones((1, 6, 2), np.float32) for t in toks})
     dump("planing_gt_segmentation_val", {t: veh[i, :, :, ::-1][None].copy() for i, t in enumerate(toks)})
@@ -67,7 +69,8 @@ def test_occupancy_flips_sign_and_steps(tmp_path):
     m = score({toks[0]: ahead, toks[1]: right}, gt)
     assert m["collision_per_step"]["occupancy_vehicle"] == pytest.approx([0, 0, 50, 0, 0, 0])
     assert m["collision_per_step"]["occupancy_vehicle_pedestrian"] == pytest.approx([50, 0, 50, 0, 0, 0])
-    assert m["uniad"]["collision"]["occupancy_vehicle"]["2s"] == 0 and m["stp3"]["collision"]["occupancy_vehicle"]["2s"] == pytest.approx(12.5)
+    assert m["uniad"]["collision"]["occupancy_vehicle"]["2s"] == 0
+    assert m["stp3"]["collision"]["occupancy_vehicle"]["2s"] == pytest.approx(12.5)
     left = np.zeros((6, 2))
     left[0] = (-1.5, 0.0)  # cols 101..104: misses col 95
     m = score({toks[0]: STILL, toks[1]: left}, gt)
@@ -77,18 +80,24 @@ def test_occupancy_flips_sign_and_steps(tmp_path):
 def test_truncation_and_clip(tmp_path):
     d, toks = gt_dir(tmp_path, [STILL, STILL], veh_cells=[(0, 1, 105, 99), (1, 2, 199, 99)], seven=False)
     gt = load_ground_truth(d, segmentation=True)
-    y049 = np.zeros((6, 2)); y049[0] = (0, 0.49)  # int(97.98) = 97: rows 97..104, misses 105
-    y050 = np.zeros((6, 2)); y050[0] = (0, 0.50)  # rows 98..105
-    far = np.zeros((6, 2)); far[1] = (0, 80.0)  # clipped to row 199
+    y049 = np.zeros((6, 2))
+    y049[0] = (0, 0.49)  # int(97.98) = 97: rows 97..104, misses 105
+    y050 = np.zeros((6, 2))
+    y050[0] = (0, 0.50)  # rows 98..105
+    far = np.zeros((6, 2))
+    far[1] = (0, 80.0)  # clipped to row 199
     assert score({toks[0]: y049, toks[1]: STILL}, gt)["collision_per_step"]["occupancy_vehicle"] == [0.0] * 6
-    assert score({toks[0]: y050, toks[1]: far}, gt)["collision_per_step"]["occupancy_vehicle"] == pytest.approx([50, 50, 0, 0, 0, 0])
+    per_step = score({toks[0]: y050, toks[1]: far}, gt)["collision_per_step"]["occupancy_vehicle"]
+    assert per_step == pytest.approx([50, 50, 0, 0, 0, 0])
 
 
 def test_gt_collision_excluded(tmp_path):
-    gt_traj = np.zeros((6, 2)); gt_traj[2] = (0.0, 3.0)  # the GT itself hits the cell at step 3
+    gt_traj = np.zeros((6, 2))
+    gt_traj[2] = (0.0, 3.0)  # the GT itself hits the cell at step 3
     d, toks = gt_dir(tmp_path, [gt_traj], veh_cells=[(0, 3, 110, 99)])
     gt = load_ground_truth(d)
-    pred = np.zeros((6, 2)); pred[2] = (0.0, 3.2)
+    pred = np.zeros((6, 2))
+    pred[2] = (0.0, 3.2)
     m = score({toks[0]: pred}, gt)
     assert m["collision_per_step"]["occupancy_vehicle"] == [0.0] * 6
     assert m["gt_collision_steps"]["occupancy_vehicle"] == [0, 0, 1, 0, 0, 0]
@@ -137,7 +146,8 @@ def test_heading_kept_when_standing():
 def test_format_errors_and_table():
     gt = GroundTruth(tokens=list("abcd"), traj=np.zeros((4, 6, 2)), mask=np.ones((4, 6, 2)),
                      seg_vehicle=pack_grid(np.zeros((4, 6, 200, 200), bool)))
-    bad = np.zeros((6, 2)); bad[3, 1] = np.nan
+    bad = np.zeros((6, 2))
+    bad[3, 1] = np.nan
     m = score({"a": np.ones((6, 2)), "b": None, "c": bad}, gt)  # "d" missing
     assert (m["n_frames"], m["n_parsed"], m["format_errors"], m["format_error_rate"]) == (4, 1, 3, 0.75)
     assert m["l2_per_step"] == pytest.approx([np.sqrt(2)] * 6)
@@ -180,7 +190,8 @@ def test_baselines_hand_computed():
     record = {"gt_boxes": np.array([[1.0, 2.0, 0, 2.0, 4.0, 1.5, 0.3]]),
               "gt_agent_fut_trajs": np.tile([0.5, 1.0], 6)[None], "gt_agent_fut_masks": np.array([[1, 1, 1, 1, 0, 0]])}
     boxes, valid = boxes_from_record(record)
-    np.testing.assert_allclose(boxes[:, 0], np.c_[1 + 0.5 * np.arange(1, 7), 2 + np.arange(1, 7), [[2.0, 4.0, 0.3]] * 6], rtol=1e-6)
+    expected = np.c_[1 + 0.5 * np.arange(1, 7), 2 + np.arange(1, 7), [[2.0, 4.0, 0.3]] * 6]
+    np.testing.assert_allclose(boxes[:, 0], expected, rtol=1e-6)
     assert valid[:, 0].tolist() == [True] * 4 + [False] * 2
 
 

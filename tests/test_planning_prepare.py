@@ -123,12 +123,14 @@ def test_errors_name_file_token_and_field(synthetic, tmp_path):
 
     src = fake_download(synthetic, tmp_path / "missing_token")
     rewrite_pickle(src / "cached_nuscenes_info.pkl", lambda d: d.pop(tok))
-    with pytest.raises(DataFormatError, match=rf"split.json: token {tok} of field 'val' is missing from .*cached_nuscenes_info.pkl"):
+    with pytest.raises(DataFormatError,
+                       match=rf"split.json: token {tok} of field 'val' is missing from .*cached_nuscenes_info.pkl"):
         prepare(src, tmp_path / "o", verbose=False)
 
     src = fake_download(synthetic, tmp_path / "missing_field")
     rewrite_pickle(src / "cached_nuscenes_info.pkl", lambda d: d[tok].pop("gt_ego_lcf_feat"))
-    with pytest.raises(DataFormatError, match=rf"cached_nuscenes_info.pkl: token {tok}: missing field 'gt_ego_lcf_feat'"):
+    with pytest.raises(DataFormatError,
+                       match=rf"cached_nuscenes_info.pkl: token {tok}: missing field 'gt_ego_lcf_feat'"):
         prepare(src, tmp_path / "o", verbose=False)
 
     src = fake_download(synthetic, tmp_path / "bad_shape")

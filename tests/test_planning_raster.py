@@ -3,7 +3,7 @@ plain reference (a per-window inside test, bits set with ``np.bitwise_or.at``): 
 byte-identical."""
 import numpy as np
 
-from planning_eval.collision import GRID, RESOLUTION, _START
+from planning_eval.collision import _START, GRID, RESOLUTION
 from planning_eval.synthetic import generate_frames, rasterize
 
 
@@ -32,7 +32,8 @@ def rasterize_reference(frames, rows):
         py = rr * RESOLUTION + _START - bb[:, 1, None, None]
         px = -(cl * RESOLUTION + _START) - bb[:, 0, None, None]
         c4, s4 = np.cos(bb[:, 4])[:, None, None], np.sin(bb[:, 4])[:, None, None]
-        inside = (np.abs(px * c4 + py * s4) <= bb[:, 2, None, None] / 2) & (np.abs(-px * s4 + py * c4) <= bb[:, 3, None, None] / 2)
+        inside = ((np.abs(px * c4 + py * s4) <= bb[:, 2, None, None] / 2)
+                  & (np.abs(-px * s4 + py * c4) <= bb[:, 3, None, None] / 2))
         inside &= (rr >= 0) & (rr < GRID) & (cl >= 0) & (cl < GRID)
         j, a, e = np.nonzero(inside)
         r_i, c_i = rr[j, a, 0], cl[j, 0, e]

@@ -14,11 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))  # eval.py is a script at the root
-import eval as eval_script  # noqa: E402
-from planning_eval import DataFormatError, load_ground_truth, load_info, load_predictions, write_predictions  # noqa: E402
-from planning_eval.loaders import (  # noqa: E402
+import eval as eval_script
+from planning_eval import DataFormatError, load_ground_truth, load_info, load_predictions, write_predictions
+from planning_eval.loaders import (
     GroundTruth,
     UnsafePickleError,
     load_pickle,
@@ -27,8 +25,10 @@ from planning_eval.loaders import (  # noqa: E402
     write_jsonl,
     write_pickle,
 )
-from planning_eval.metrics import score  # noqa: E402
-from planning_eval.synthetic import write_dataset  # noqa: E402
+from planning_eval.metrics import score
+from planning_eval.synthetic import write_dataset
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def strict_json(text: str):
@@ -151,7 +151,8 @@ def test_real_shaped_pickles_load_as_before(protocol):
         "structured": np.zeros(2, dtype=[("x", "<f4"), ("valid", "?")]),
     }
     got = loads_pickle(pickle.dumps(obj, protocol=protocol))
-    assert got["record"]["token"] == "c" * 32 and got["record"]["gt_names"].tolist() == ["car", "human.pedestrian.adult"]
+    assert got["record"]["token"] == "c" * 32
+    assert got["record"]["gt_names"].tolist() == ["car", "human.pedestrian.adult"]
     assert got["record"]["gt_names"].dtype.kind == "U" and got["gt_traj"]["a" * 32].dtype == np.float32
     np.testing.assert_array_equal(got["gt_traj"]["b" * 32][0, 1:], six[0])
     assert got["grid"].shape == (1, 6, 200, 200) and got["names_object"].tolist() == ["car", "truck"]
@@ -258,7 +259,8 @@ def test_ground_truth_shapes(tmp_path, ds, val):
         broken = {t: a.copy() for t, a in trajs.items()}
         broken[val[2]][0, 4, 0] = value
         pickle.dump(broken, open(d / "gt_traj.pkl", "wb"))
-        with pytest.raises(DataFormatError, match=rf"gt_traj.pkl: NaN or inf in the trajectory of 1 token\(s\): {val[2]}"):
+        with pytest.raises(DataFormatError,
+                           match=rf"gt_traj.pkl: NaN or inf in the trajectory of 1 token\(s\): {val[2]}"):
             load_ground_truth(d, segmentation=False)
 
 

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from planning_eval import META_ACTIONS, meta_action, notable_objects
-from planning_eval.collision import RESOLUTION, _START, box_corners
+from planning_eval.collision import _START, RESOLUTION, box_corners
 from planning_eval.metrics import score
 from planning_eval.prompt import object_tracks
 from planning_eval.synthetic import generate_frames, ground_truth, rasterize
@@ -78,11 +78,11 @@ def test_raster_matches_dense_reference(frames):
                 g = frames.grid_class[i, m]
                 if g == 0:
                     continue
-                x, y, w, l, yaw = frames.boxes[i, t, m].astype(np.float64)
+                x, y, w, length, yaw = frames.boxes[i, t, m].astype(np.float64)
                 px, py = cx[None, :] - x, cy[:, None] - y
                 u = px * np.cos(yaw) + py * np.sin(yaw)
                 v = -px * np.sin(yaw) + py * np.cos(yaw)
-                inside = (np.abs(u) <= w / 2) & (np.abs(v) <= l / 2)
+                inside = (np.abs(u) <= w / 2) & (np.abs(v) <= length / 2)
                 ref_p |= inside
                 if g == 1:
                     ref_v |= inside

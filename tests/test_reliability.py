@@ -273,7 +273,6 @@ def test_bad_records_are_named(tmp_path, record, match):
     (["--nope.field=1"], "unknown config section 'nope'"),
 ])
 def test_train_py_names_a_bad_flag(tmp_path, capsys, extra, match):
-    sys.path.insert(0, ROOT)
     import train as train_script
 
     with pytest.raises(SystemExit) as e:
@@ -285,7 +284,6 @@ def test_train_py_names_a_bad_flag(tmp_path, capsys, extra, match):
 
 @pytest.mark.parametrize("flag,value", [("--batch-size", "0"), ("--max-new-tokens", "0"), ("--limit", "-1")])
 def test_eval_generate_names_a_bad_count(tmp_path, flag, value):
-    sys.path.insert(0, ROOT)
     import eval as eval_script
 
     with pytest.raises(ValueError, match=rf"\({flag}\) must be an integer >= 1, got {value}"):

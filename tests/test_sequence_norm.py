@@ -127,8 +127,8 @@ def test_micro_batches_add_up_to_the_batch(kind):
     total, grads = 0.0, [torch.zeros_like(hs), torch.zeros_like(ws)]
     for rows in ([0], [1, 2]):
         h, w = hs[rows].clone().requires_grad_(True), ws.clone().requires_grad_(True)
-        part = _fused(kind, h, w, ht[rows], wt, y[rows], mask[rows], weights=sequence_weights(mask[rows], torch.float64),
-                      num_tokens=B)
+        part = _fused(kind, h, w, ht[rows], wt, y[rows], mask[rows],
+                      weights=sequence_weights(mask[rows], torch.float64), num_tokens=B)
         gh, gw = torch.autograd.grad(part, (h, w))
         total += part.item()
         grads[0][rows] += gh

@@ -3,8 +3,14 @@ import os
 
 import pytest
 
-from distill.tokenizer import (check_same_tokenizer, eos_token_ids, load_tokenizer, pad_token_id, save_tokenizer,
-                               train_tokenizer)
+from distill.tokenizer import (
+    check_same_tokenizer,
+    eos_token_ids,
+    load_tokenizer,
+    pad_token_id,
+    save_tokenizer,
+    train_tokenizer,
+)
 from distill_helpers import HAND_WRITTEN
 
 TEXTS = [m["content"] for r in HAND_WRITTEN for m in r["messages"]] * 5
@@ -97,8 +103,8 @@ def test_a_preset_run_trains_the_configured_number_split():
 
     cfg = tiny("sft")
     for numbers, piece in (("digits", "7"), ("decimal", ".74")):
-        run = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, path=fixture_data(), tokenizer_numbers=numbers,
-                                                                tokenizer_vocab_size=700))
+        data = dataclasses.replace(cfg.data, path=fixture_data(), tokenizer_numbers=numbers, tokenizer_vocab_size=700)
+        run = dataclasses.replace(cfg, data=data)
         tok = resolve_tokenizer(run, "tiny-teacher")
         pieces = [tok.decode([i]) for i in tok("(0.74,1.74) (2.74,3.74)", add_special_tokens=False)["input_ids"]]
         assert piece in pieces and (numbers == "decimal") == (".74" in pieces), (numbers, pieces)

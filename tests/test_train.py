@@ -14,10 +14,8 @@ import tempfile
 import pytest
 import torch
 
-sys.path.insert(0, os.path.dirname(__file__))
-from distill_helpers import fixture_data, reference_nll, sft_run, sft_teacher, tiny_cfg  # noqa: E402
+from distill_helpers import fixture_data, reference_nll, sft_run, sft_teacher, tiny_cfg
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 GOLDEN = os.path.join(os.path.dirname(os.path.abspath(__file__)), "golden")
 
 
@@ -163,7 +161,6 @@ def test_clear_errors(tmp_path, capsys):
     with pytest.raises(ValueError, match="vocabularies differ"):
         train(tiny_cfg("rl", data, str(tmp_path / "f"), model=str(tmp_path / "wide"), teacher=sft_teacher()))
 
-    sys.path.insert(0, ROOT)
     import train as train_script
 
     for argv, match in [(["--method", "dpo"], "unknown method 'dpo'"),
@@ -225,22 +222,6 @@ def test_bf16_mixed_precision_gkd_step_on_gpu():
     assert all(v.dtype == torch.float32 for v in p.values())  # fp32 master weights
 
 
-def regenerate_golden():
-    os.makedirs(GOLDEN, exist_ok=True)
-    for method in ("sft", "gkd", "rl"):
-        history, _ = run(method)
-        with open(os.path.join(GOLDEN, f"{method}_tiny.txt"), "w") as f:
-            f.writelines(f"{r['step']} {r['loss']:.8g}\n" for r in history)
-        print(method, [round(r["loss"], 6) for r in history])
-
-
-if __name__ == "__main__":
-    if sys.argv[1:] == ["--regenerate-golden"]:
-        regenerate_golden()
-    else:
-        raise SystemExit(__doc__)
-
-
 @pytest.mark.parametrize("completion_only,norm", [(True, "global"), (False, "global"), (True, "sequence")])
 def test_sft_loss_is_the_mean_over_the_supervised_tokens(completion_only, norm):
     """The first step's logged loss against a float64 reference from the starting weights: the
@@ -277,3 +258,19 @@ def test_completion_only_loss_false_is_an_sft_option(tmp_path):
     cfg = tiny_cfg("gkd", fixture_data(), str(tmp_path / "a"), teacher=sft_teacher(), completion_only_loss=False)
     with pytest.raises(ValueError, match="completion_only_loss=false is an sft option"):
         train(cfg)
+
+
+def regenerate_golden():
+    os.makedirs(GOLDEN, exist_ok=True)
+    for method in ("sft", "gkd", "rl"):
+        history, _ = run(method)
+        with open(os.path.join(GOLDEN, f"{method}_tiny.txt"), "w") as f:
+            f.writelines(f"{r['step']} {r['loss']:.8g}\n" for r in history)
+        print(method, [round(r["loss"], 6) for r in history])
+
+
+if __name__ == "__main__":
+    if sys.argv[1:] == ["--regenerate-golden"]:
+        regenerate_golden()
+    else:
+        raise SystemExit(__doc__)
