@@ -31,8 +31,8 @@ import tempfile
 import numpy as np
 import torch
 
-from distill.checkpoint_io import disk_full, umask_mode
 from distill.config import RunConfig, from_dict, to_dict
+from planning_eval.files import atomic_write_text, disk_full, umask_mode
 
 __all__ = ["save_checkpoint", "with_stop_ids", "generation_config", "read_generation_config", "write_run_config",
            "atomic_write_text", "load_trainer_state", "load_run_config", "rng_state", "set_rng_state",
@@ -105,24 +105,6 @@ def set_rng_state(state: dict) -> None:
                          n["cached_gaussian"]))
     if state.get("cuda") is not None and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
-
-
-def atomic_write_text(path: str, text: str) -> None:
-    """Write ``text`` to a temp file beside ``path``, then os.replace it into place (mode per umask)."""
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)),
-                               prefix="." + os.path.basename(path) + ".tmp-")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.chmod(tmp, umask_mode(directory=False))
-        os.replace(tmp, path)
-    except BaseException as e:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        err = disk_full(e, path)
-        if err is e:
-            raise
-        raise err from None
 
 
 def write_run_config(path: str, cfg: RunConfig) -> None:

@@ -14,10 +14,8 @@ this module for ``CausalLM.from_pretrained`` / ``save_pretrained``, not the reve
 """
 from __future__ import annotations
 
-import errno
 import json
 import os
-import tempfile
 from typing import Any
 
 import torch
@@ -25,9 +23,9 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 
 from distill.qwen3_config import Qwen3Config
+from planning_eval.files import atomic_path
 
-__all__ = ["load_hf_checkpoint", "save_hf_checkpoint", "check_state_dict", "hf_name", "our_name", "umask_mode",
-           "disk_full"]
+__all__ = ["load_hf_checkpoint", "save_hf_checkpoint", "check_state_dict", "hf_name", "our_name"]
 
 _INDEX = "model.safetensors.index.json"
 _SINGLE = "model.safetensors"
@@ -102,38 +100,10 @@ def check_state_dict(state: dict[str, torch.Tensor], expected: dict[str, torch.S
                              f"expected {tuple(shape)}")
 
 
-def umask_mode(directory: bool) -> int:
-    """The mode a plain ``open`` / ``mkdir`` would give under the process's umask (temp files and
-    directories are created owner-only; what is moved into place gets this mode)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return (0o777 if directory else 0o666) & ~mask
-
-
-def disk_full(e: BaseException, path: str) -> BaseException:
-    """An ``OSError`` of a full disk (ENOSPC / EDQUOT) restated to name what was being written;
-    any other exception unchanged."""
-    if isinstance(e, OSError) and e.errno in (errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC)):
-        return OSError(e.errno, f"no space left on the device while writing {path}; nothing there was replaced "
-                                "(what was written before is intact); free space and run again")
-    return e
-
-
 def _atomic_write(path: str, write) -> None:
-    d = os.path.dirname(path) or "."
-    fd, tmp = tempfile.mkstemp(dir=d, prefix="." + os.path.basename(path) + ".", suffix=".tmp")
-    os.close(fd)
-    try:
+    """``write(tmp)`` then move ``tmp`` to ``path`` (``planning_eval.files.atomic_path``)."""
+    with atomic_path(path) as tmp:
         write(tmp)
-        os.chmod(tmp, umask_mode(directory=False))
-        os.replace(tmp, path)
-    except BaseException as e:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        err = disk_full(e, path)
-        if err is e:
-            raise
-        raise err from None
 
 
 def save_hf_checkpoint(path: str | os.PathLike, config_dict: dict[str, Any],

@@ -14,8 +14,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 from pathlib import Path
+
+from planning_eval.files import atomic_path, atomic_write_text
 
 __all__ = ["write_report", "findings"]
 
@@ -155,9 +156,8 @@ def _legend(ax) -> None:
 
 
 def _save(fig, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    fig.savefig(tmp, bbox_inches="tight", format="png")
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, bbox_inches="tight", format="png")
 
 
 def write_report(out: Path, recipe, stages: dict, rows: dict, best: dict) -> dict:
@@ -220,7 +220,5 @@ def write_report(out: Path, recipe, stages: dict, rows: dict, best: dict) -> dic
         *([f"![{f}]({f})" for f in figures] or [note or "none"]),
         "",
     ]
-    tmp = out / ".report.md.tmp"
-    tmp.write_text("\n".join(lines))
-    os.replace(tmp, out / "report.md")
+    atomic_write_text(out / "report.md", "\n".join(lines))
     return report

@@ -4,8 +4,9 @@ Plain-logit losses (``jsd``, ``advantage``), their fused chunked LM-head version
 and no-grad diagnostics (``metrics``). Every loss is (sum over valid tokens of weight * loss) /
 num_tokens; ``sequence_weights`` gives the per-sequence average (``_rows``).
 
-Shape letters (used in every module): B batch, T time, N = B * T rows, R valid rows, C chunk rows,
-V vocabulary, H student hidden, K teacher hidden.
+Shape letters (the project's legend, docs/interfaces.md "Shape letters", used in every module): B
+batch, T time, N = B * T rows, R valid rows, C chunk rows, V vocabulary, H student hidden, K
+teacher hidden.
 """
 from ._rows import sequence_weights
 from .advantage import sampled_token_advantage

@@ -7,13 +7,13 @@ imported inside the functions (an optional dependency), through the object API (
 """
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Mapping
 
 import numpy as np
 
 from .collision import EGO_LENGTH, EGO_WIDTH, box_corners
+from .files import atomic_path
 
 FRAME_KINDS = ("turn", "left", "right", "stop", "lane_change", "worst", "disagree")
 _COLOURS = ("tab:blue", "tab:green", "tab:red", "tab:orange", "tab:purple", "tab:brown", "tab:pink", "tab:cyan")
@@ -106,7 +106,6 @@ def plot_frame(record: dict, predictions: Mapping[str, np.ndarray], out_path, *,
         ax.set_title(title, fontsize=9)
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_path.with_name(f".{out_path.name}.tmp")
-    fig.savefig(tmp, bbox_inches="tight", format=(out_path.suffix[1:] or "png"))
-    os.replace(tmp, out_path)
+    with atomic_path(out_path) as tmp:
+        fig.savefig(tmp, bbox_inches="tight", format=(out_path.suffix[1:] or "png"))
     return scores

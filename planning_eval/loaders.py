@@ -43,19 +43,18 @@ file: ``DataFormatError`` naming the file and the token(s).
 from __future__ import annotations
 
 import _compat_pickle
-import errno
 import importlib
 import io
 import json
 import math
-import os
 import pickle
 import sys
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from .files import atomic_path
 
 GRID = 200
 PACKED = GRID // 8
@@ -77,29 +76,10 @@ def examples(items, k: int = 5) -> str:
 
 
 # ----------------------------------------------------------------------------- atomic writers
-def _file_mode() -> int:
-    """The mode a plain ``open`` gives under the process's umask (temp files are owner-only)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
-
-
 def _atomic(path, write, mode: str) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, mode, **({} if "b" in mode else {"encoding": "utf-8"})) as f:
-            write(f)
-        os.chmod(tmp, _file_mode())
-        os.replace(tmp, path)
-    except BaseException as e:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        if isinstance(e, OSError) and e.errno in (errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC)):
-            raise OSError(e.errno, f"no space left on the device while writing {path}; it was not replaced "
-                                   "(what was written before is intact); free space and run again") from None
-        raise
+    """``write(f)`` into ``path`` atomically (``planning_eval.files``), ``f`` opened with ``mode``."""
+    with atomic_path(path) as tmp, open(tmp, mode, **({} if "b" in mode else {"encoding": "utf-8"})) as f:
+        write(f)
 
 
 def write_pickle(path, obj) -> None:

@@ -46,12 +46,12 @@ import collections
 import os
 import shutil
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from . import layout
+from .files import atomic_path, umask_mode
 from .layout import INFO_FILE, SPLITS_FILE
 from .loaders import (
     DataFormatError,
@@ -103,24 +103,17 @@ def _link_or_copy(src: Path, dst: Path, copy: bool) -> str:
     dst.parent.mkdir(parents=True, exist_ok=True)
     if dst.exists() and os.path.samefile(src, dst):
         return "same"
-    fd, tmp = tempfile.mkstemp(dir=dst.parent, prefix=f".{dst.name}.", suffix=".tmp")
-    os.close(fd)
-    os.unlink(tmp)
-    how = "copy"
-    try:
-        if not copy:
+    how = "copy" if copy else "link"
+    with atomic_path(dst, chmod=False) as tmp:  # a hard link shares its source's inode: its mode stays
+        os.unlink(tmp)
+        if how == "link":
             try:
                 os.link(src, tmp)
-                how = "link"
             except OSError:  # another file system, or links not supported
-                pass
+                how = "copy"
         if how == "copy":
             shutil.copyfile(src, tmp)
-        os.replace(tmp, dst)
-    except BaseException:
-        if os.path.lexists(tmp):
-            os.unlink(tmp)
-        raise
+            os.chmod(tmp, umask_mode())
     return how
 
 

@@ -1,7 +1,7 @@
 """A preallocated key/value cache for batched, left-padded decoding (no transformers cache objects).
 
-Shape legend: L layers, B batch rows, S cache slots (prompt_len + max_new_tokens), t tokens in the
-current forward, Hkv key/value heads, D head_dim.
+Shape letters (docs/interfaces.md, "Shape letters"): L layers, B batch rows, S cache slots
+(prompt_len + max_new_tokens), t tokens in the current forward, Hkv key/value heads, D head_dim.
 
 Slots are shared by all rows and filled left to right: slot s holds every row's token at step s
 of the (left-padded) batch, and ``key_valid[b, s]`` says whether row b's slot s is a real token.

@@ -1,7 +1,8 @@
 """Batched autoregressive sampling with a preallocated KV cache: ``generate`` -> ``Rollout``.
 
-Shape legend: B batch rows, P longest prompt, N max_new_tokens, T = P + L total columns where
-L <= N is the longest completion produced, V vocabulary, S = P + N cache slots.
+Shape letters (the project's legend, docs/interfaces.md "Shape letters"): B batch rows, P longest
+prompt, M max_new_tokens, G <= M the longest completion generated, T = P + G total columns, V
+vocabulary, S = P + M cache slots.
 
 Algorithm (docs/method.md, "Sampling"):
   1. Left-pad the prompts to P; positions are cumsum(prompt_mask) - 1 per row, so a row's first
@@ -10,13 +11,13 @@ Algorithm (docs/method.md, "Sampling"):
   3. Decode: sample in fp32 (``rollout.sampling``), force finished rows to ``pad_token_id`` with
      log-prob 0, record, then one cached forward of the (B, 1) new tokens at per-row positions.
      A row finishes at its first token in ``eos_token_ids``; that EOS is part of the completion
-     (completion_mask covers it), nothing after it is. Rows that never stop run to N tokens.
+     (completion_mask covers it), nothing after it is. Rows that never stop run to M tokens.
   4. "All rows done?" is read on the host only every ``stop_check_interval`` steps, so the decode
      loop does not synchronise with the device every token.
 
 The forward contract a model must satisfy ("any model" works if it has these):
   * ``model.kv_layout() -> (num_layers, num_kv_heads, head_dim)``; dtype and device are those of
-    ``next(model.parameters())``; the cache is allocated once for S = P + N slots.
+    ``next(model.parameters())``; the cache is allocated once for S = P + M slots.
   * ``model.forward_cached(input_ids (B, t) long, position_ids (B, t) long, cache: KVCache,
     last_only: bool) -> logits (B, t, V)`` (or (B, 1, V) when ``last_only``), any float dtype.
     Each attention layer i calls ``keys, values, mask = cache.update(i, k, v)`` once per call with
@@ -40,7 +41,7 @@ path up to floating-point reduction order.
 Deliberate choices:
   1. ``Rollout.logprobs`` holds log q(token) of the distribution sampled from (after temperature,
      top-k, top-p); for greedy (temperature 0) it holds log_softmax(raw logits) at the argmax.
-  2. ``tokens`` is trimmed to P + L columns (L = longest completion); all-pad trailing columns
+  2. ``tokens`` is trimmed to P + G columns (G = longest completion); all-pad trailing columns
      (from the periodic stop check) are dropped.
   3. Per-row seeds: ``seed`` may be a sequence of B ints; row b then draws its race noise from its
      own torch.Generator seeded with ``seed[b]`` (``rollout.sampling.race_noise``), V exponentials
@@ -172,10 +173,10 @@ def generate(model, prompts: Sequence[Sequence[int]], *, max_new_tokens: int, te
     prompt_ids, prompt_valid = _left_pad(prompts, pad_token_id)  # (B, P)
     B, P = prompt_ids.shape
     generator = _generators(seed, generator, B, device)
-    N = max_new_tokens
+    M = max_new_tokens
     prompt_ids, prompt_valid = prompt_ids.to(device), prompt_valid.to(device)
     num_layers, num_kv, head_dim = model.kv_layout()
-    cache = KVCache(num_layers, B, P + N, num_kv, head_dim, dtype=param.dtype, device=device)
+    cache = KVCache(num_layers, B, P + M, num_kv, head_dim, dtype=param.dtype, device=device)
     eos = torch.tensor(sorted(set(int(e) for e in eos_token_ids)), dtype=torch.long, device=device)
 
     # ---- prefill --------------------------------------------------------------------------
@@ -184,15 +185,15 @@ def generate(model, prompts: Sequence[Sequence[int]], *, max_new_tokens: int, te
     logits = model.forward_cached(prompt_ids, positions, cache, last_only=True)[:, -1]  # (B, V)
     next_pos = positions[:, -1:] + 1  # (B, 1)
 
-    step = _GraphStep(model, cache, B, device) if cuda_graph and N > 1 else None
-    out = torch.full((B, N), pad_token_id, dtype=torch.long, device=device)  # (B, N)
-    out_lp = torch.zeros(B, N, dtype=torch.float32, device=device)  # (B, N)
-    out_mask = torch.zeros(B, N, dtype=torch.bool, device=device)  # (B, N)
+    step = _GraphStep(model, cache, B, device) if cuda_graph and M > 1 else None
+    out = torch.full((B, M), pad_token_id, dtype=torch.long, device=device)  # (B, M)
+    out_lp = torch.zeros(B, M, dtype=torch.float32, device=device)  # (B, M)
+    out_mask = torch.zeros(B, M, dtype=torch.bool, device=device)  # (B, M)
     done = torch.zeros(B, dtype=torch.bool, device=device)  # (B,)
     pad = torch.full((B,), pad_token_id, dtype=torch.long, device=device)
 
     # ---- decode ---------------------------------------------------------------------------
-    for i in range(N):
+    for i in range(M):
         tok, lp = select_tokens(logits, temperature=temperature, top_k=top_k, top_p=top_p, generator=generator)
         active = ~done
         tok = torch.where(active, tok, pad)
@@ -201,7 +202,7 @@ def generate(model, prompts: Sequence[Sequence[int]], *, max_new_tokens: int, te
         out_mask[:, i] = active
         if eos.numel():
             done = done | torch.isin(tok, eos)
-        if i + 1 == N or ((i + 1) % stop_check_interval == 0 and bool(done.all())):
+        if i + 1 == M or ((i + 1) % stop_check_interval == 0 and bool(done.all())):
             break
         if step is not None:
             logits = step(tok, next_pos)
@@ -212,13 +213,13 @@ def generate(model, prompts: Sequence[Sequence[int]], *, max_new_tokens: int, te
 
     # ---- assemble -------------------------------------------------------------------------
     lengths = out_mask.sum(dim=1)  # (B,)
-    L = int(lengths.max())
-    tokens = torch.cat([prompt_ids, out[:, :L]], dim=1)  # (B, P + L)
+    G = int(lengths.max())
+    tokens = torch.cat([prompt_ids, out[:, :G]], dim=1)  # (B, P + G)
     zeros = torch.zeros(B, P, dtype=torch.bool, device=device)
-    completion_mask = torch.cat([zeros, out_mask[:, :L]], dim=1)
-    prompt_mask = torch.cat([prompt_valid, torch.zeros(B, L, dtype=torch.bool, device=device)], dim=1)
-    logprobs = torch.cat([torch.zeros(B, P, dtype=torch.float32, device=device), out_lp[:, :L]], dim=1)
-    out_cpu, lengths_cpu = out[:, :L].cpu(), lengths.cpu()
+    completion_mask = torch.cat([zeros, out_mask[:, :G]], dim=1)
+    prompt_mask = torch.cat([prompt_valid, torch.zeros(B, G, dtype=torch.bool, device=device)], dim=1)
+    logprobs = torch.cat([torch.zeros(B, P, dtype=torch.float32, device=device), out_lp[:, :G]], dim=1)
+    out_cpu, lengths_cpu = out[:, :G].cpu(), lengths.cpu()
     completions = [out_cpu[b, : int(lengths_cpu[b])].tolist() for b in range(B)]
     return Rollout(tokens=tokens, prompt_mask=prompt_mask, completion_mask=completion_mask,
                    logprobs=logprobs, completions=completions, finished=done.clone())

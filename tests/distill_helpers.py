@@ -1,12 +1,17 @@
-"""Shared fixtures of the distill / train.py tests: GPT-Driver-style data directories, a briefly
-SFT-trained tiny teacher, and tiny run configs. Cached per test session (tempdirs)."""
+"""Shared helpers of the distill / train.py tests: GPT-Driver-style data directories, a briefly
+SFT-trained tiny teacher, tiny run configs and tiny Qwen3 model configs.
+
+Plain functions that build into a given directory (``write_fixture_data``, ``write_synthetic_data``,
+``train_sft_teacher``), so that code outside pytest (the subprocess workers of test_distributed.py and
+test_reliability.py, ``test_train.py --regenerate-golden``) builds the same bytes as the tests.
+tests/conftest.py wraps them in session-scoped fixtures (``fixture_data_dir``, ``synthetic_data_dir``,
+``sft_run_result``, ``sft_teacher_dir``): built once per test session, in pytest's temporary directory."""
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import os
-import tempfile
+from typing import NamedTuple
 
 HAND_WRITTEN = [  # GPT-Driver-style records (docs/data_format.md, "Rendering the prompt and the answer")
     {"token": "a" * 32, "messages": [
@@ -73,26 +78,28 @@ def _record(rng, i: int) -> dict:
                                                {"role": "assistant", "content": answer}]}
 
 
-@functools.lru_cache(maxsize=None)
-def fixture_data(num_train: int = 16, num_val: int = 8, seed: int = 0) -> str:
-    """train.json / val.json of GPT-Driver-style records from a seeded generator of this file, so the
-    training tests (and the golden losses) do not move when planning_eval.synthetic changes."""
+def write_fixture_data(out_dir: str | os.PathLike, num_train: int = 16, num_val: int = 8, seed: int = 0) -> str:
+    """Write train.json / val.json of GPT-Driver-style records from a seeded generator of this file into
+    ``out_dir`` (created if missing) and return it, so the training tests (and the golden losses) do not
+    move when planning_eval.synthetic changes. The fixture ``fixture_data_dir`` holds the defaults."""
     import numpy as np
 
+    out = os.fspath(out_dir)
+    os.makedirs(out, exist_ok=True)
     rng = np.random.default_rng(seed)
-    out = tempfile.mkdtemp(prefix="dd_data_")
     recs = [_record(rng, i) for i in range(num_train + num_val)]
     write_jsonl(os.path.join(out, "train.json"), recs[:num_train])
     write_jsonl(os.path.join(out, "val.json"), recs[num_train:])
     return out
 
 
-@functools.lru_cache(maxsize=None)
-def synthetic_data(num_train: int = 16, num_val: int = 8, seed: int = 0) -> str:
-    """A planning_eval.synthetic directory (the real generator; at most one object per scene)."""
+def write_synthetic_data(out_dir: str | os.PathLike, num_train: int = 16, num_val: int = 8, seed: int = 0) -> str:
+    """A planning_eval.synthetic directory (the real generator; at most one object per scene) written
+    into ``out_dir``; returns it. The fixture ``synthetic_data_dir`` holds the defaults."""
     from planning_eval.synthetic import write_dataset
 
-    out = tempfile.mkdtemp(prefix="dd_syn_")
+    out = os.fspath(out_dir)
+    os.makedirs(out, exist_ok=True)
     write_dataset(out, num_train, num_val, seed, max_objects=1)
     return out
 
@@ -112,20 +119,51 @@ def tiny_cfg(method: str, data: str, out: str, *, model: str | None = None, teac
         log=dataclasses.replace(cfg.log, tqdm=False))
 
 
-@functools.lru_cache(maxsize=None)
-def sft_run():
-    """tiny-teacher trained for 4 SFT steps (one epoch) on ``fixture_data()``: (history, run dir)."""
+class TinyRun(NamedTuple):
+    """What a tiny training run leaves: its per-step history and its run directory."""
+
+    history: list
+    out: str
+
+
+def tiny_run_cfg(method: str, data: str, out: str, *, teacher: str | None = None, steps: int = 4,
+                 model: str | None = None):
+    """``tiny_cfg`` with a checkpoint every 2 steps: the runs of the golden losses and the SFT teacher."""
+    cfg = tiny_cfg(method, data, out, model=model, teacher=teacher, steps=steps)
+    return dataclasses.replace(cfg, checkpoint=dataclasses.replace(cfg.checkpoint, every_steps=2))
+
+
+def train_tiny_run(method: str, data: str, out: str, *, teacher: str | None = None, steps: int = 4,
+                   model: str | None = None) -> TinyRun:
+    """Train ``tiny_run_cfg(...)`` into ``out``."""
     from distill.trainer import train
 
-    out = tempfile.mkdtemp(prefix="dd_teacher_")
-    cfg = tiny_cfg("sft", fixture_data(), out, steps=4)
-    cfg = dataclasses.replace(cfg, checkpoint=dataclasses.replace(cfg.checkpoint, every_steps=2))
-    return train(cfg), out
+    return TinyRun(train(tiny_run_cfg(method, data, out, teacher=teacher, steps=steps, model=model)), out)
 
 
-def sft_teacher() -> str:
-    """The GKD / RL teacher of the tests: ``sft_run()``'s epoch_1 checkpoint."""
-    return os.path.join(sft_run()[1], "epoch_1")
+def train_sft_teacher(data: str, out: str) -> TinyRun:
+    """tiny-teacher trained for 4 SFT steps (one epoch of ``write_fixture_data``'s 16 examples) into
+    ``out``. The fixture ``sft_run_result`` holds it for the session."""
+    return train_tiny_run("sft", data, out, steps=4)
+
+
+def sft_teacher_path(run_dir: str) -> str:
+    """The GKD / RL teacher of the tests in a ``train_sft_teacher`` run: its epoch_1 checkpoint."""
+    return os.path.join(run_dir, "epoch_1")
+
+
+def tiny_qwen3_config(vocab_size: int = 96, *, tied: bool = True, heads: int = 4, kv: int = 2, **overrides):
+    """A ``distill.model.Qwen3Config`` of a two-layer model small enough for exact parity tests on a
+    CPU: hidden 64, MLP 80, head_dim 16, RoPE theta 1e4, init std 0.1; ``overrides`` are further
+    Qwen3Config fields (max_window_layers follows num_hidden_layers unless given)."""
+    from distill.model import Qwen3Config
+
+    fields = dict(vocab_size=vocab_size, hidden_size=64, intermediate_size=80, num_hidden_layers=2,
+                  num_attention_heads=heads, num_key_value_heads=kv, head_dim=16, rope_theta=10000.0,
+                  tie_word_embeddings=tied, initializer_range=0.1)
+    fields.update(overrides)
+    fields.setdefault("max_window_layers", fields["num_hidden_layers"])
+    return Qwen3Config(**fields)
 
 
 def reference_nll(model, example):

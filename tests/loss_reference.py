@@ -3,7 +3,8 @@
 Written from the definitions in docs/method.md ("Generalized JSD (the GKD loss)" and "Sampled-token
 advantage (the RL baseline)") with ``math`` only, independent of the tensor code under test (no
 torch.log_softmax, no F.kl_div). Slow by design: tiny shapes only.
-Also a plain float64 torch cross-entropy used as an autograd gradient reference.
+Also a plain float64 torch cross-entropy used as an autograd gradient reference, and the seeded
+random inputs of the loss tests (``random_logits``, ``random_linear_inputs``, ``ragged_mask``).
 """
 from __future__ import annotations
 
@@ -109,3 +110,35 @@ def torch_cross_entropy(logits: torch.Tensor, targets: torch.Tensor, mask=None, 
 def ragged_mask(lengths, T: int) -> torch.Tensor:
     """(B, T) bool with lengths[b] leading valid positions per row."""
     return torch.arange(T)[None, :] < torch.tensor(lengths)[:, None]
+
+
+def random_logits(shape, vocab: int, seed: int | torch.Generator = 0, dtype=torch.float64, *,
+                  scale: float = 2.0) -> torch.Tensor:
+    """(*shape, vocab) logits: float64 standard normals times ``scale``, then cast to ``dtype``.
+    ``seed``: an int (a fresh generator seeded with it) or a ``torch.Generator`` to draw on from."""
+    g = seed if isinstance(seed, torch.Generator) else torch.Generator().manual_seed(seed)
+    return (torch.randn(*shape, vocab, generator=g, dtype=torch.float64) * scale).to(dtype)
+
+
+def random_linear_inputs(shape, hidden: int, vocab: int, lengths, *, teacher_hidden: int | None = None,
+                         seed: int = 0, dtype=torch.float64, flat: bool = False, weight_scale: float = 0.7):
+    """Inputs of the fused (hidden @ weight.T) losses from one generator seeded with ``seed``, drawn
+    in this order, all float64 and then cast to ``dtype``: student hidden states (*shape, hidden),
+    student weight (vocab, hidden) * weight_scale, with ``teacher_hidden`` the teacher's hidden states
+    (*shape, teacher_hidden) and weight (vocab, teacher_hidden) * weight_scale, then tokens (*shape,)
+    in [0, vocab). ``shape`` is (B, T); the mask is ``ragged_mask(lengths, T)``; ``flat`` draws and
+    returns (B * T,) leading dims instead.
+    Returns (hs, ws, ht, wt, tokens, mask) with a teacher, (hs, ws, tokens, mask) without."""
+    B, T = shape
+    g = torch.Generator().manual_seed(seed)
+    lead = (B * T,) if flat else (B, T)
+    hs = torch.randn(*lead, hidden, generator=g, dtype=torch.float64)
+    ws = torch.randn(vocab, hidden, generator=g, dtype=torch.float64) * weight_scale
+    weights = [hs, ws]
+    if teacher_hidden is not None:
+        ht = torch.randn(*lead, teacher_hidden, generator=g, dtype=torch.float64)
+        wt = torch.randn(vocab, teacher_hidden, generator=g, dtype=torch.float64) * weight_scale
+        weights += [ht, wt]
+    tokens = torch.randint(0, vocab, lead, generator=g)
+    mask = ragged_mask(lengths, T)
+    return (*(x.to(dtype) for x in weights), tokens, mask.reshape(-1) if flat else mask)

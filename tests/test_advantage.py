@@ -10,9 +10,10 @@ MASK = ref.ragged_mask([5, 2, 1], 5)
 
 
 def _inputs(B=3, T=5, seed=0, dtype=torch.float64):
+    """Student logits, teacher logits (B, T, V) and sampled tokens (B, T), in turn from one generator."""
     g = torch.Generator().manual_seed(seed)
-    zs = (torch.randn(B, T, V, generator=g, dtype=torch.float64) * 2).to(dtype)
-    zt = (torch.randn(B, T, V, generator=g, dtype=torch.float64) * 2).to(dtype)
+    zs = ref.random_logits((B, T), V, g, dtype)
+    zt = ref.random_logits((B, T), V, g, dtype)
     y = torch.randint(0, V, (B, T), generator=g)
     return zs, zt, y
 

@@ -4,14 +4,13 @@ import copy
 import dataclasses
 import json
 import os
-import tempfile
 
 import pytest
 
 from distill.chat import CHAT_TEMPLATES, QWEN3_TEMPLATE, set_chat_template, template_kind
 from distill.data import load_examples
 from distill.tokenizer import load_tokenizer, save_tokenizer, train_tokenizer
-from distill_helpers import fixture_data, sft_teacher, tiny_cfg, write_jsonl
+from distill_helpers import tiny_cfg, write_jsonl
 from planning_eval import SYSTEM_MESSAGE
 
 USER = """
@@ -143,10 +142,10 @@ def test_saved_template_is_what_transformers_renders(tmp_path, tok):
     assert hf.apply_chat_template(msgs, tokenize=False) == EXPECTED_PROMPT + EXPECTED_ANSWER
 
 
-def _gkd(out, student, teacher, **data_or_model):
+def _gkd(data_dir, out, student, teacher, **data_or_model):
     from distill.trainer import train
 
-    cfg = tiny_cfg("gkd", fixture_data(), out, model=student, teacher=teacher, steps=1)
+    cfg = tiny_cfg("gkd", data_dir, out, model=student, teacher=teacher, steps=1)
     model = {k: v for k, v in data_or_model.items() if k in ("adopt_teacher_template",)}
     data = {k: v for k, v in data_or_model.items() if k not in model}
     cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, **model),
@@ -154,19 +153,21 @@ def _gkd(out, student, teacher, **data_or_model):
     return train(cfg)
 
 
-def test_the_template_survives_a_teacher_to_student_run():
-    teacher = sft_teacher()  # an SFT run of the tiny preset: data.chat_template = qwen3_nothink
+def test_the_template_survives_a_teacher_to_student_run(tmp_path, fixture_data_dir, sft_teacher_dir):
+    teacher = sft_teacher_dir  # an SFT run of the tiny preset: data.chat_template = qwen3_nothink
     t_tok = load_tokenizer(teacher)
     assert template_kind(t_tok) == "qwen3_nothink"
-    out = tempfile.mkdtemp(prefix="dd_tpl_")
-    _gkd(out, "tiny-student", teacher)
+    out = str(tmp_path / "gkd")
+    _gkd(fixture_data_dir, out, "tiny-student", teacher)
     s_tok = load_tokenizer(os.path.join(out, "step_1"))
     assert s_tok.chat_template == t_tok.chat_template
 
 
-def test_a_student_template_that_differs_from_the_teacher_is_an_error_or_an_explicit_override(capsys):
-    teacher = sft_teacher()
-    student = tempfile.mkdtemp(prefix="dd_tpl_student_")
+def test_a_student_template_that_differs_from_the_teacher_is_an_error_or_an_explicit_override(
+        capsys, tmp_path, fixture_data_dir, sft_teacher_dir):
+    teacher, data = sft_teacher_dir, fixture_data_dir
+    student = str(tmp_path / "student")
+    os.makedirs(student)
     # a student directory with the teacher's weights and vocabulary, but Qwen3's stock template
     for name in ("config.json", "model.safetensors"):
         with open(os.path.join(teacher, name), "rb") as src, open(os.path.join(student, name), "wb") as dst:
@@ -174,12 +175,12 @@ def test_a_student_template_that_differs_from_the_teacher_is_an_error_or_an_expl
     save_tokenizer(set_chat_template(load_tokenizer(teacher), "qwen3"), student)
     with pytest.raises(ValueError, match=r"chat template differs from the teacher's .*qwen3 vs the teacher's "
                                          r"qwen3_nothink.*adopt_teacher_template=true"):
-        _gkd(tempfile.mkdtemp(prefix="dd_tpl_"), student, teacher)
-    out = tempfile.mkdtemp(prefix="dd_tpl_")
-    _gkd(out, student, teacher, adopt_teacher_template=True)
+        _gkd(data, str(tmp_path / "refused"), student, teacher)
+    out = str(tmp_path / "adopted")
+    _gkd(data, out, student, teacher, adopt_teacher_template=True)
     assert "using the teacher's (model.adopt_teacher_template=true)" in capsys.readouterr().out
     assert load_tokenizer(os.path.join(out, "step_1")).chat_template == load_tokenizer(teacher).chat_template
     # the teacher's template must be of the configured kind
     with pytest.raises(ValueError, match=r"its saved chat template is qwen3_nothink, but data.chat_template is "
                                          r"'qwen3'.*--data.chat_template=qwen3_nothink"):
-        _gkd(tempfile.mkdtemp(prefix="dd_tpl_"), "tiny-student", teacher, chat_template="qwen3")
+        _gkd(data, str(tmp_path / "wrong_kind"), "tiny-student", teacher, chat_template="qwen3")

@@ -7,7 +7,7 @@ import torch
 
 from distill.data import collate, load_examples, read_messages
 from distill.tokenizer import train_tokenizer
-from distill_helpers import HAND_WRITTEN, synthetic_data, write_jsonl
+from distill_helpers import HAND_WRITTEN, write_jsonl
 
 
 @pytest.fixture(scope="module")
@@ -34,8 +34,8 @@ def test_labels_cover_the_assistant_turn(tmp_path, tok, template, generation_pro
         assert list(e.answer_ids[-2:]) == [im_end] + newline
 
 
-def test_synthetic_files_load(tok):
-    exs = load_examples(f"{synthetic_data()}/train.json", tok, max_prompt_tokens=4096, max_answer_tokens=512)
+def test_synthetic_files_load(tok, synthetic_data_dir):
+    exs = load_examples(f"{synthetic_data_dir}/train.json", tok, max_prompt_tokens=4096, max_answer_tokens=512)
     assert len(exs) == 16 and all(tok.decode(e.answer_ids).startswith("Thoughts:") for e in exs)
     assert all("Trajectory:\n[(" in tok.decode(e.answer_ids) for e in exs)
 

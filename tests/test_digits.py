@@ -2,7 +2,7 @@
 import math
 import os
 
-from distill_helpers import fixture_data, reference_nll, sft_teacher
+from distill_helpers import reference_nll
 
 
 def test_char_classes_name_waypoint_coordinate_and_digit():
@@ -20,13 +20,13 @@ def test_char_classes_name_waypoint_coordinate_and_digit():
     assert _char_classes("no trajectory here 1.00") == {}
 
 
-def test_digit_losses_split_the_answer_loss_exactly():
+def test_digit_losses_split_the_answer_loss_exactly(fixture_data_dir, sft_teacher_dir):
     from distill.data import load_examples
     from distill.digits import digit_losses, main
     from distill.model import CausalLM
     from distill.tokenizer import load_tokenizer
 
-    ckpt, data = sft_teacher(), fixture_data()
+    ckpt, data = sft_teacher_dir, fixture_data_dir
     model, tok = CausalLM.from_pretrained(ckpt).eval(), load_tokenizer(ckpt)
     examples = load_examples(os.path.join(data, "val.json"), tok, max_prompt_tokens=4096, max_answer_tokens=4096)[:4]
     r = digit_losses(model, tok, examples, batch_size=3)
@@ -42,7 +42,7 @@ def test_digit_losses_split_the_answer_loss_exactly():
     assert out["n_examples"] == 2 and len(out["nats"]["y_tenths"]) == 6
 
 
-def test_decimal_tokens_count_as_one_fraction_each():
+def test_decimal_tokens_count_as_one_fraction_each(fixture_data_dir):
     """With ``numbers="decimal"`` a token such as ``.74`` is one ``fraction`` of one coordinate, an
     integer token such as ``12`` one ``int``; the split still adds up to the answer's NLL."""
     from distill.data import load_examples
@@ -52,7 +52,7 @@ def test_decimal_tokens_count_as_one_fraction_each():
     from distill.tokenizer import model_vocab_size, train_tokenizer
     from planning_eval import load_messages
 
-    data = fixture_data()
+    data = fixture_data_dir
     texts = [m["content"] for r in load_messages(os.path.join(data, "train.json")) for m in r["messages"]]
     tok = train_tokenizer(texts + [" ".join(f"{i % 7}.{i:02d}" for i in range(100))] * 20, 700, numbers="decimal")
     model = CausalLM(model_preset("tiny-student", model_vocab_size(tok)), seed=0).eval()

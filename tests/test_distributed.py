@@ -13,11 +13,10 @@ import json
 import os
 import subprocess
 import sys
-import tempfile
 
 import pytest
 
-from distill_helpers import fixture_data, sft_teacher, tiny_cfg
+from distill_helpers import tiny_cfg
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 METHODS = ("sft", "gkd", "rl")
@@ -90,23 +89,24 @@ def worker(out, data, teacher):
 
 
 @pytest.mark.slow
-def test_two_ranks_equal_one_process_and_one_gather_per_unit():
+def test_two_ranks_equal_one_process_and_one_gather_per_unit(tmp_path, fixture_data_dir, sft_teacher_dir):
     from safetensors.torch import load_file
 
     from distill.trainer import train
 
-    data, teacher = fixture_data(), sft_teacher()
-    out2 = tempfile.mkdtemp(prefix="dd_d1_2_")
+    data, teacher = fixture_data_dir, sft_teacher_dir
+    out2 = str(tmp_path / "two_ranks")
+    os.makedirs(out2)
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
                              os.path.abspath(__file__), "--worker", out2, data, teacher], cwd=ROOT, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     single = {}
     for method in METHODS:  # the one-process runs, while the ranks work
-        out1 = tempfile.mkdtemp(prefix=f"dd_d1_1_{method}_")
+        out1 = str(tmp_path / f"one_process_{method}")
         single[method] = (train(d1_cfg(method, data, out1, teacher)), out1)
     for method in SEQUENCE_METHODS:
-        out1 = tempfile.mkdtemp(prefix=f"dd_d1_1_{method}_sequence_")
+        out1 = str(tmp_path / f"one_process_{method}_sequence")
         single[f"{method}_sequence"] = (train(d1_cfg(method, data, out1, teacher, loss_norm="sequence")), out1)
     log, _ = proc.communicate(timeout=400)
     assert proc.returncode == 0, log[-4000:]

@@ -13,21 +13,13 @@ from losses import (
 )
 
 B, T, H, K, V = 3, 6, 8, 12, 23  # teacher hidden K != student hidden H
-N = B * T
 LENGTHS = [6, 2, 3]
 
 
 def _inputs(seed=0, dtype=torch.float32, three_d=True):
-    g = torch.Generator().manual_seed(seed)
-    lead = (B, T) if three_d else (N,)
-    hs = torch.randn(*lead, H, generator=g, dtype=torch.float64)
-    ws = torch.randn(V, H, generator=g, dtype=torch.float64) * 0.7
-    ht = torch.randn(*lead, K, generator=g, dtype=torch.float64)
-    wt = torch.randn(V, K, generator=g, dtype=torch.float64) * 0.7
-    y = torch.randint(0, V, lead, generator=g)
-    mask = ref.ragged_mask(LENGTHS, T)
-    mask = mask if three_d else mask.reshape(-1)
-    return [x.to(dtype) for x in (hs, ws, ht, wt)] + [y, mask]
+    """(hs, ws, ht, wt, y, mask) of this file's shapes; (B * T,) leading dims where not three_d."""
+    return ref.random_linear_inputs((B, T), H, V, LENGTHS, teacher_hidden=K, seed=seed, dtype=dtype,
+                                    flat=not three_d)
 
 
 def _grads(loss, *xs):

@@ -7,16 +7,12 @@ import loss_reference as ref
 from losses import fused_linear_cross_entropy
 
 B, T, H, V = 3, 6, 8, 23
-MASK = ref.ragged_mask([6, 2, 3], T)
+LENGTHS = [6, 2, 3]
 
 
 def _inputs(seed=0, dtype=torch.float32, three_d=True):
-    g = torch.Generator().manual_seed(seed)
-    lead = (B, T) if three_d else (B * T,)
-    hidden = torch.randn(*lead, H, generator=g, dtype=torch.float64).to(dtype)
-    weight = (torch.randn(V, H, generator=g, dtype=torch.float64) * 0.7).to(dtype)
-    targets = torch.randint(0, V, lead, generator=g)
-    return hidden, weight, targets, MASK if three_d else MASK.reshape(-1)
+    """(hidden, weight, targets, mask) of this file's shapes; (B * T,) leading dims where not three_d."""
+    return ref.random_linear_inputs((B, T), H, V, LENGTHS, seed=seed, dtype=dtype, flat=not three_d)
 
 
 @pytest.mark.parametrize("chunk_size", [1, 7, 64, None])

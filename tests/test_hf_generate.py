@@ -8,10 +8,10 @@ import torch
 
 import rollout
 from distill.checkpoint import generation_config, save_checkpoint, with_stop_ids
-from distill.model import CausalLM, Qwen3Config
+from distill.model import CausalLM
 from distill.presets import tiny
 from distill.tokenizer import eos_token_ids, model_vocab_size, pad_token_id, train_tokenizer
-from distill_helpers import HAND_WRITTEN
+from distill_helpers import HAND_WRITTEN, tiny_qwen3_config
 
 transformers = pytest.importorskip("transformers")
 
@@ -23,9 +23,9 @@ def tok():
 
 def test_hf_generate_stops_at_the_first_im_end_like_rollout(tmp_path, tok):
     im_end, endoftext = tok.convert_tokens_to_ids("<|im_end|>"), tok.convert_tokens_to_ids("<|endoftext|>")
-    cfg = Qwen3Config(vocab_size=model_vocab_size(tok), hidden_size=64, intermediate_size=128, num_hidden_layers=2,
-                      num_attention_heads=4, num_key_value_heads=2, head_dim=16, tie_word_embeddings=False,
-                      max_position_embeddings=1024)
+    # Qwen3Config's default init std and RoPE theta, not tiny_qwen3_config's: the greedy path below depends on them
+    cfg = tiny_qwen3_config(model_vocab_size(tok), tied=False, intermediate_size=128, initializer_range=0.02,
+                            rope_theta=1_000_000.0, max_position_embeddings=1024)
     model = CausalLM(cfg, seed=0).eval()
     prompt = tok.apply_chat_template(HAND_WRITTEN[0]["messages"][:2], add_generation_prompt=True, tokenize=False)
     ids = tok(prompt, add_special_tokens=False)["input_ids"]
@@ -59,9 +59,7 @@ def test_hf_generate_stops_at_the_first_im_end_like_rollout(tmp_path, tok):
 
 def test_real_checkpoint_ids_and_generation_fields_are_kept(tok):
     im_end, endoftext = tok.convert_tokens_to_ids("<|im_end|>"), tok.convert_tokens_to_ids("<|endoftext|>")
-    cfg = with_stop_ids(Qwen3Config(vocab_size=512, hidden_size=32, intermediate_size=64, num_hidden_layers=1,
-                                    num_attention_heads=2, num_key_value_heads=1, head_dim=16,
-                                    bos_token_id=endoftext, eos_token_id=7, pad_token_id=None), tok)
+    cfg = with_stop_ids(tiny_qwen3_config(512, bos_token_id=endoftext, eos_token_id=7, pad_token_id=None), tok)
     assert (cfg.bos_token_id, cfg.eos_token_id, cfg.pad_token_id) == (endoftext, 7, endoftext)
     base = {"bos_token_id": endoftext, "eos_token_id": [9, im_end], "top_p": 0.95, "top_k": 20, "temperature": 0.6,
             "do_sample": True, "transformers_version": "4.51.0"}

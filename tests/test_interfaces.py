@@ -37,11 +37,10 @@ _FIELD = object()  # a dataclass field reached as a class attribute
 
 
 def _tiny_model():
-    from distill.model import CausalLM, Qwen3Config
+    from distill.model import CausalLM
+    from distill_helpers import tiny_qwen3_config
 
-    cfg = Qwen3Config(vocab_size=64, hidden_size=16, intermediate_size=32, num_hidden_layers=1,
-                      num_attention_heads=2, num_key_value_heads=1, head_dim=8, max_window_layers=1)
-    return CausalLM(cfg, seed=0)
+    return CausalLM(tiny_qwen3_config(), seed=0)
 
 
 PLACEHOLDERS = {"model": _tiny_model}

@@ -11,13 +11,9 @@ BETAS = [0.0, 0.1, 0.5, 0.9, 1.0]
 V = 7
 
 
-def _logits(*shape, scale=2.0, seed=0, dtype=torch.float64):
-    g = torch.Generator().manual_seed(seed)
-    return (torch.randn(*shape, generator=g, dtype=torch.float64) * scale).to(dtype)
-
-
 def _pair(B=3, T=5, seed=0, dtype=torch.float64):
-    return _logits(B, T, V, seed=seed, dtype=dtype), _logits(B, T, V, seed=seed + 100, dtype=dtype)
+    """Student and teacher logits (B, T, V), each from its own generator (seeds seed and seed + 100)."""
+    return ref.random_logits((B, T), V, seed, dtype), ref.random_logits((B, T), V, seed + 100, dtype)
 
 
 MASK = ref.ragged_mask([5, 2, 1], 5)  # unequal valid counts per row
@@ -55,7 +51,7 @@ def test_swap_symmetry(beta):
 
 
 def test_half_beta_symmetric_and_bounded_by_ln2():
-    zs, zt = _logits(4, 6, V, scale=30.0, seed=3), _logits(4, 6, V, scale=30.0, seed=4)  # near-disjoint
+    zs, zt = ref.random_logits((4, 6), V, 3, scale=30.0), ref.random_logits((4, 6), V, 4, scale=30.0)  # near-disjoint
     per_token = [
         generalized_jsd(zs[i : i + 1, j : j + 1], zt[i : i + 1, j : j + 1], beta=0.5).item()
         for i in range(4) for j in range(6)
@@ -136,7 +132,7 @@ def test_all_masked_gives_zero_and_finite_zero_gradient(num_tokens):
 @pytest.mark.parametrize("beta", [0.0, 0.3, 1.0])
 @pytest.mark.parametrize("tau", [1.0, 2.0])
 def test_gradcheck(beta, tau):
-    zs, zt = _logits(2, 3, 5, seed=1), _logits(2, 3, 5, seed=2)
+    zs, zt = ref.random_logits((2, 3), 5, 1), ref.random_logits((2, 3), 5, 2)
     mask = ref.ragged_mask([3, 2], 3)
     zs.requires_grad_(True)
     assert torch.autograd.gradcheck(lambda z: generalized_jsd(z, zt, mask, beta=beta, temperature=tau), (zs,))

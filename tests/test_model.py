@@ -7,16 +7,13 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from distill.model import CausalLM, Qwen3Config
+from distill_helpers import tiny_qwen3_config
 
 transformers = pytest.importorskip("transformers")
 
-
-def tiny_config(tied=True, kv=2, heads=4, bias=False, **kw):
-    base = dict(vocab_size=96, hidden_size=64, intermediate_size=80, num_hidden_layers=2,
-                num_attention_heads=heads, num_key_value_heads=kv, head_dim=16, rope_theta=10000.0,
-                tie_word_embeddings=tied, initializer_range=0.1, attention_bias=bias, max_window_layers=2)
-    base.update(kw)
-    return Qwen3Config(**base)
+# the fields of tiny_qwen3_config that the HF-built model of test_hf_to_ours_parity takes (HF's defaults elsewhere)
+HF_SHAPE_FIELDS = ("vocab_size", "hidden_size", "intermediate_size", "num_hidden_layers", "num_attention_heads",
+                   "num_key_value_heads", "head_dim", "tie_word_embeddings", "initializer_range")
 
 
 def hf_load(path):
@@ -36,7 +33,7 @@ def ragged_batch(vocab, B=3, T=14, seed=0):
 @pytest.mark.parametrize("tied", [True, False])
 @pytest.mark.parametrize("heads,kv", [(4, 4), (4, 2), (4, 1)])
 def test_ours_to_hf_parity(tmp_path, tied, heads, kv):
-    model = CausalLM(tiny_config(tied=tied, heads=heads, kv=kv), seed=1).eval()
+    model = CausalLM(tiny_qwen3_config(tied=tied, heads=heads, kv=kv), seed=1).eval()
     model.save_pretrained(tmp_path)
     names = set(load_file(tmp_path / "model.safetensors"))
     assert ("lm_head.weight" in names) == (not tied)
@@ -55,7 +52,7 @@ def test_ours_to_hf_parity(tmp_path, tied, heads, kv):
 def test_right_padded_batch_takes_the_causal_path_with_equal_logits(tmp_path):
     """Right padding (every row a valid prefix) uses the unmasked causal kernel; the valid
     positions must equal HF with the explicit mask and each row run alone."""
-    model = CausalLM(tiny_config(), seed=3).eval()
+    model = CausalLM(tiny_qwen3_config(), seed=3).eval()
     model.save_pretrained(tmp_path)
     hf = hf_load(tmp_path)
     ids, left = ragged_batch(96, B=3, T=14, seed=4)
@@ -73,9 +70,8 @@ def test_right_padded_batch_takes_the_causal_path_with_equal_logits(tmp_path):
 @pytest.mark.parametrize("tied", [True, False])
 @pytest.mark.parametrize("heads,kv", [(4, 4), (4, 2), (8, 2)])
 def test_hf_to_ours_parity(tmp_path, tied, heads, kv):
-    cfg = transformers.Qwen3Config(vocab_size=96, hidden_size=64, intermediate_size=80, num_hidden_layers=2,
-                                   num_attention_heads=heads, num_key_value_heads=kv, head_dim=16,
-                                   rope_theta=50000.0, tie_word_embeddings=tied, initializer_range=0.1)
+    shape = tiny_qwen3_config(tied=tied, heads=heads, kv=kv)
+    cfg = transformers.Qwen3Config(**{f: getattr(shape, f) for f in HF_SHAPE_FIELDS}, rope_theta=50000.0)
     torch.manual_seed(0)
     hf = transformers.Qwen3ForCausalLM(cfg).eval()
     hf.save_pretrained(tmp_path)
@@ -97,7 +93,7 @@ def test_hf_to_ours_parity(tmp_path, tied, heads, kv):
 
 
 def test_attention_bias_parity(tmp_path):
-    model = CausalLM(tiny_config(bias=True), seed=2).eval()
+    model = CausalLM(tiny_qwen3_config(attention_bias=True), seed=2).eval()
     with torch.no_grad():
         for layer in model.layers:
             for proj in ("q_proj", "k_proj", "v_proj", "o_proj"):
@@ -110,7 +106,7 @@ def test_attention_bias_parity(tmp_path):
 
 
 def test_pure_padding_row_is_finite_and_grads_flow():
-    model = CausalLM(tiny_config(), seed=0)
+    model = CausalLM(tiny_qwen3_config(), seed=0)
     ids, mask = ragged_batch(96)
     mask[0] = 0
     model(ids, attention_mask=mask).sum().backward()
@@ -121,7 +117,7 @@ def test_gradient_checkpointing_same_grads():
     ids, mask = ragged_batch(96)
     grads = []
     for ckpt in (False, True):
-        model = CausalLM(tiny_config(tied=False), seed=4).train()
+        model = CausalLM(tiny_qwen3_config(tied=False), seed=4).train()
         model.gradient_checkpointing = ckpt
         model(ids, attention_mask=mask).float().pow(2).mean().backward()
         grads.append([p.grad.clone() for p in model.parameters()])
@@ -130,7 +126,7 @@ def test_gradient_checkpointing_same_grads():
 
 
 def test_seeded_init_and_roundtrip(tmp_path):
-    a, b = CausalLM(tiny_config(), seed=7), CausalLM(tiny_config(), seed=7)
+    a, b = CausalLM(tiny_qwen3_config(), seed=7), CausalLM(tiny_qwen3_config(), seed=7)
     assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
     std = a.embed_tokens.weight.std().item()
     assert 0.08 < std < 0.12  # initializer_range 0.1
@@ -142,14 +138,14 @@ def test_seeded_init_and_roundtrip(tmp_path):
     assert not [f for f in os.listdir(tmp_path) if f.endswith(".tmp")]
     bf = CausalLM.from_pretrained(tmp_path, dtype=torch.bfloat16)
     assert bf.embed_tokens.weight.dtype == torch.bfloat16
-    for m in (bf, a.to(torch.bfloat16), CausalLM(tiny_config()).to_empty(device="cpu")):
+    for m in (bf, a.to(torch.bfloat16), CausalLM(tiny_qwen3_config()).to_empty(device="cpu")):
         assert m.inv_freq.dtype == torch.float32 and torch.equal(m.inv_freq, c.inv_freq)  # RoPE stays exact
     bf.save_pretrained(tmp_path / "bf16")
     assert json.loads((tmp_path / "bf16" / "config.json").read_text())["dtype"] == "bfloat16"
 
 
 def test_sharded_checkpoint_loads(tmp_path):
-    model = CausalLM(tiny_config(tied=False), seed=5)
+    model = CausalLM(tiny_qwen3_config(tied=False), seed=5)
     model.save_pretrained(tmp_path / "full")
     tensors = load_file(tmp_path / "full" / "model.safetensors")
     names = sorted(tensors)
@@ -170,7 +166,7 @@ def test_sharded_checkpoint_loads(tmp_path):
 
 
 def _corrupt(tmp_path, edit_tensors=None, edit_config=None):
-    model = CausalLM(tiny_config(tied=False), seed=6)
+    model = CausalLM(tiny_qwen3_config(tied=False), seed=6)
     model.save_pretrained(tmp_path)
     tensors = load_file(tmp_path / "model.safetensors")
     if edit_tensors:
@@ -240,7 +236,7 @@ def test_real_qwen3_configs_parse():
 
 
 def test_bf16_matches_hf_bf16(tmp_path):
-    CausalLM(tiny_config(), seed=8).save_pretrained(tmp_path)
+    CausalLM(tiny_qwen3_config(), seed=8).save_pretrained(tmp_path)
     ours = CausalLM.from_pretrained(tmp_path, dtype=torch.bfloat16).eval()
     hf = transformers.AutoModelForCausalLM.from_pretrained(tmp_path, dtype=torch.bfloat16, attn_implementation="sdpa")
     ids = torch.randint(0, 96, (2, 200), generator=torch.Generator().manual_seed(8))

@@ -357,9 +357,9 @@ def test_a_full_disk_while_writing_an_output_names_it_and_keeps_the_old_file(tmp
 
     def full(*args, **kwargs):
         raise OSError(errno.ENOSPC, "No space left on device")
-    monkeypatch.setattr(loaders.os, "chmod", full)  # inside the write, after the data went to the temp file
-    with pytest.raises(OSError, match=r"no space left on the device while writing .*metrics.json; it was not "
-                                      r"replaced"):
+    monkeypatch.setattr(os, "chmod", full)  # inside the write, after the data went to the temp file
+    with pytest.raises(OSError, match=r"no space left on the device while writing .*metrics.json; nothing there "
+                                      r"was replaced"):
         loaders.write_json(dest, {"a": 2})
     assert dest.read_text().strip() == '{"a": 1}' and sorted(p.name for p in tmp_path.iterdir()) == ["metrics.json"]
 

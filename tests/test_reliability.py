@@ -9,20 +9,19 @@ import pickle
 import shutil
 import subprocess
 import sys
-import tempfile
 
 import pytest
 import torch
 from safetensors.torch import load_file
 
-from distill_helpers import HAND_WRITTEN, fixture_data, sft_run, tiny_cfg, write_jsonl
+from distill_helpers import HAND_WRITTEN, tiny_cfg, tiny_run_cfg, write_jsonl
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 
 
-def _sft(out, steps=2, every=None, data=None, **train):
-    cfg = tiny_cfg("sft", data or fixture_data(), out, model="tiny-student", steps=steps, **train)
+def _sft(out, data, steps=2, every=None, **train):
+    cfg = tiny_cfg("sft", data, out, model="tiny-student", steps=steps, **train)
     if every:
         cfg = dataclasses.replace(cfg, checkpoint=dataclasses.replace(cfg.checkpoint, every_steps=every))
     return cfg
@@ -48,15 +47,15 @@ def test_config_rejects_bad_optimiser_values(override, field):
 
 # ---- a non-finite step stops the run; the last good checkpoint stays resumable ----------------
 @pytest.mark.parametrize("where", ["loss", "grad_norm"])
-def test_a_non_finite_step_stops_cleanly_and_the_last_checkpoint_resumes(monkeypatch, where):
+def test_a_non_finite_step_stops_cleanly_and_the_last_checkpoint_resumes(monkeypatch, where, tmp_path,
+                                                                         fixture_data_dir, sft_run_result):
     import losses
     from distill import distributed as dd
     from distill.trainer import NonFiniteError, train
 
-    history, reference = sft_run()  # tiny-teacher, 4 steps, a checkpoint every 2
-    out = tempfile.mkdtemp(prefix="dd_nan_")
-    cfg = tiny_cfg("sft", fixture_data(), out, steps=4)
-    cfg = dataclasses.replace(cfg, checkpoint=dataclasses.replace(cfg.checkpoint, every_steps=2))
+    history, reference = sft_run_result  # tiny-teacher, 4 steps, a checkpoint every 2
+    out = str(tmp_path / "nan")
+    cfg = tiny_run_cfg("sft", fixture_data_dir, out, steps=4)  # the same run
     calls = {"n": 0}
     if where == "loss":
         real = losses.fused_linear_cross_entropy
@@ -89,25 +88,25 @@ def test_a_non_finite_step_stops_cleanly_and_the_last_checkpoint_resumes(monkeyp
 
 
 # ---- a run directory reused by accident ----------------------------------------------------------
-def test_an_out_holding_a_run_is_refused_and_overwrite_is_explicit(tmp_path, capsys):
+def test_an_out_holding_a_run_is_refused_and_overwrite_is_explicit(tmp_path, capsys, fixture_data_dir):
     from distill.trainer import train
 
     out = str(tmp_path / "run")
-    train(_sft(out))
+    train(_sft(out, fixture_data_dir))
     before = {n: os.path.getmtime(os.path.join(out, n)) for n in os.listdir(out)}
     with pytest.raises(FileExistsError, match=r"--out .*run already holds a run \(epoch_\d+|step_2.*metrics\.jsonl"
                                               r"\): pass --resume .* or choose another --out"):
-        train(_sft(out))
+        train(_sft(out, fixture_data_dir))
     assert {n: os.path.getmtime(os.path.join(out, n)) for n in os.listdir(out)} == before  # nothing touched
     capsys.readouterr()
-    train(_sft(out), overwrite=True)
+    train(_sft(out, fixture_data_dir), overwrite=True)
     log = capsys.readouterr().out
     assert "--overwrite: removed" in log and "metrics.jsonl" in log
     # an out with only a config or a tokenizer holds no run yet: no refusal
     fresh = tmp_path / "fresh"
     fresh.mkdir()
     (fresh / "run_config.json").write_text("{}")
-    train(_sft(str(fresh)))
+    train(_sft(str(fresh), fixture_data_dir))
 
 
 def test_stale_temporaries_are_removed_and_logged_and_a_moved_aside_checkpoint_restored(tmp_path, capsys):
@@ -141,16 +140,16 @@ def test_a_torn_last_metrics_line_is_dropped_with_a_warning(tmp_path, capsys):
         kept_metrics_lines(str(p), 3)
 
 
-def test_resume_after_the_training_data_changed_is_refused(tmp_path, capsys):
+def test_resume_after_the_training_data_changed_is_refused(tmp_path, capsys, fixture_data_dir):
     from distill.trainer import train
 
     data = tmp_path / "data"
-    shutil.copytree(fixture_data(), data)
+    shutil.copytree(fixture_data_dir, data)
     out = str(tmp_path / "run")
-    train(_sft(out, steps=2, every=1, data=str(data)))
+    train(_sft(out, str(data), steps=2, every=1))
     with open(data / "train.json", "a") as f:  # one more example: the batches no longer continue the run
         f.write(open(data / "val.json").readline())
-    cfg = _sft(out, steps=2, every=1, data=str(data))
+    cfg = _sft(out, str(data), steps=2, every=1)
     with pytest.raises(ValueError, match=r"the training data changed since it was written .*16 examples\) then, .*"
                                          r"17 examples\) now.*--allow-data-change"):
         train(cfg, resume=os.path.join(out, "step_1"))
@@ -168,23 +167,23 @@ class _Payload:
         return (open, (self.path, "w"))  # would create a file when unpickled
 
 
-def test_a_resume_state_that_is_not_plain_data_is_refused(tmp_path):
+def test_a_resume_state_that_is_not_plain_data_is_refused(tmp_path, fixture_data_dir):
     from distill.trainer import train
 
     out = str(tmp_path / "run")
-    train(_sft(out, steps=1))
+    train(_sft(out, fixture_data_dir, steps=1))
     marker = tmp_path / "pwned"
     with open(os.path.join(out, "step_1", "trainer_state.pt"), "wb") as f:
         pickle.dump({"step": 1, "optimizer": _Payload(str(marker)), "scheduler": {}, "rng": {}}, f, protocol=2)
     with pytest.raises(ValueError, match=r"trainer_state.pt: refused to load: it holds objects other than tensors"):
-        train(_sft(out, steps=1), resume=out)
+        train(_sft(out, fixture_data_dir, steps=1), resume=out)
     assert not marker.exists()
 
 
-def test_a_truncated_safetensors_file_names_the_file(tmp_path):
+def test_a_truncated_safetensors_file_names_the_file(tmp_path, sft_run_result):
     from distill.model import CausalLM
 
-    _, run_dir = sft_run()
+    _, run_dir = sft_run_result
     ckpt = tmp_path / "ckpt"
     shutil.copytree(os.path.join(run_dir, "step_2"), ckpt)
     weights = ckpt / "model.safetensors"
@@ -194,21 +193,21 @@ def test_a_truncated_safetensors_file_names_the_file(tmp_path):
 
 
 # ---- writing -----------------------------------------------------------------------------------
-def _model_and_tokenizer():
+def _model_and_tokenizer(run_dir):
     from distill.model import CausalLM
     from distill.tokenizer import load_tokenizer
 
-    path = os.path.join(sft_run()[1], "step_2")
+    path = os.path.join(run_dir, "step_2")
     return CausalLM.from_pretrained(path), load_tokenizer(path)
 
 
-def test_a_full_disk_while_writing_a_checkpoint_names_it_and_keeps_the_old_one(tmp_path, monkeypatch):
+def test_a_full_disk_while_writing_a_checkpoint_names_it_and_keeps_the_old_one(tmp_path, monkeypatch, sft_run_result):
     import safetensors.torch
 
     from distill.checkpoint import save_checkpoint
     from distill.presets import tiny
 
-    model, tok = _model_and_tokenizer()
+    model, tok = _model_and_tokenizer(sft_run_result.out)
     dest = tmp_path / "step_1"
     save_checkpoint(dest, model_state=model.state_dict(), model_config=model.config, tokenizer=tok, run_config=tiny())
     before = {n: (dest / n).read_bytes() for n in os.listdir(dest)}
@@ -225,11 +224,11 @@ def test_a_full_disk_while_writing_a_checkpoint_names_it_and_keeps_the_old_one(t
     assert sorted(os.listdir(tmp_path)) == ["step_1"]  # no temporary left behind
 
 
-def test_checkpoints_follow_the_umask(tmp_path):
+def test_checkpoints_follow_the_umask(tmp_path, sft_run_result):
     from distill.checkpoint import save_checkpoint
     from distill.presets import tiny
 
-    model, tok = _model_and_tokenizer()
+    model, tok = _model_and_tokenizer(sft_run_result.out)
     old = os.umask(0o022)
     try:
         save_checkpoint(tmp_path / "c", model_state=model.state_dict(), model_config=model.config, tokenizer=tok,
@@ -272,23 +271,23 @@ def test_bad_records_are_named(tmp_path, record, match):
     (["--train.loss_norm=token"], "train.loss_norm must be one of"),
     (["--nope.field=1"], "unknown config section 'nope'"),
 ])
-def test_train_py_names_a_bad_flag(tmp_path, capsys, extra, match):
+def test_train_py_names_a_bad_flag(tmp_path, capsys, extra, match, fixture_data_dir):
     import train as train_script
 
     with pytest.raises(SystemExit) as e:
-        train_script.main(["--method", "sft", "--data", fixture_data(), "--model", "tiny-student", "--out",
+        train_script.main(["--method", "sft", "--data", fixture_data_dir, "--model", "tiny-student", "--out",
                            str(tmp_path / "run"), *extra])
     assert e.value.code == 2 and match in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
 
 
 @pytest.mark.parametrize("flag,value", [("--batch-size", "0"), ("--max-new-tokens", "0"), ("--limit", "-1")])
-def test_eval_generate_names_a_bad_count(tmp_path, flag, value):
+def test_eval_generate_names_a_bad_count(tmp_path, flag, value, fixture_data_dir, sft_run_result):
     import eval as eval_script
 
     with pytest.raises(ValueError, match=rf"\({flag}\) must be an integer >= 1, got {value}"):
-        eval_script.main(["generate", "--checkpoint", os.path.join(sft_run()[1], "step_2"), "--data", fixture_data(),
-                          "--out", str(tmp_path / "g"), flag, value])
+        eval_script.main(["generate", "--checkpoint", os.path.join(sft_run_result.out, "step_2"),
+                          "--data", fixture_data_dir, "--out", str(tmp_path / "g"), flag, value])
     assert not (tmp_path / "g").exists()
 
 
@@ -310,7 +309,7 @@ def worker(out, data, fault):
     if fault != "-":
         os.environ[FAULT_ENV] = fault
     resume = out if os.path.isdir(out) and any(n.startswith("step_") for n in os.listdir(out)) else None
-    train(_sft(out, steps=4, every=1, data=data), resume=resume)
+    train(_sft(out, data, steps=4, every=1), resume=resume)
 
 
 def _worker(out, data, fault="-"):
@@ -321,8 +320,8 @@ def _worker(out, data, fault="-"):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("fault", ["step_3:weights", "step_3:state"])
-def test_killed_inside_a_checkpoint_write_then_resumed_is_bit_identical(tmp_path, fault):
-    data = fixture_data()
+def test_killed_inside_a_checkpoint_write_then_resumed_is_bit_identical(tmp_path, fault, fixture_data_dir):
+    data = fixture_data_dir
     plain = _worker(str(tmp_path / "plain"), data)
     assert plain.returncode == 0, plain.stderr[-3000:]
     killed = _worker(str(tmp_path / "killed"), data, fault)

@@ -8,16 +8,15 @@ import pytest
 import torch
 
 import rollout
-from distill.model import CausalLM, Qwen3Config
+from distill.model import CausalLM
+from distill_helpers import tiny_qwen3_config
 from rollout import KVCache, generate
 
 VOCAB = 384
 
 
 def tiny_model(seed=0, tied=True, kv=2):
-    cfg = Qwen3Config(vocab_size=VOCAB, hidden_size=64, intermediate_size=96, num_hidden_layers=2,
-                      num_attention_heads=4, num_key_value_heads=kv, head_dim=16, rope_theta=10000.0,
-                      tie_word_embeddings=tied, initializer_range=0.2, max_window_layers=2)
+    cfg = tiny_qwen3_config(VOCAB, tied=tied, kv=kv, intermediate_size=96, initializer_range=0.2)
     return CausalLM(cfg, seed=seed).eval()
 
 

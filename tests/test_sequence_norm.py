@@ -19,13 +19,8 @@ LENGTHS = [7, 2, 4]
 
 
 def _inputs(seed=0):
-    g = torch.Generator().manual_seed(seed)
-    hs = torch.randn(B, T, H, generator=g, dtype=torch.float64)
-    ws = torch.randn(V, H, generator=g, dtype=torch.float64) * 0.7
-    ht = torch.randn(B, T, K, generator=g, dtype=torch.float64)
-    wt = torch.randn(V, K, generator=g, dtype=torch.float64) * 0.7
-    y = torch.randint(0, V, (B, T), generator=g)
-    return hs, ws, ht, wt, y, ref.ragged_mask(LENGTHS, T)
+    """(hs, ws, ht, wt, y, mask) of this file's shapes, float64."""
+    return ref.random_linear_inputs((B, T), H, V, LENGTHS, teacher_hidden=K, seed=seed)
 
 
 def _token_losses(kind, zs, zt, y, b, beta=0.5, tau=1.0):

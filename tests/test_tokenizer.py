@@ -94,16 +94,15 @@ def test_errors(tmp_path, saved):
     check_same_tokenizer(load_tokenizer(saved), load_tokenizer(saved))
 
 
-def test_a_preset_run_trains_the_configured_number_split():
+def test_a_preset_run_trains_the_configured_number_split(fixture_data_dir):
     import dataclasses
 
     from distill.presets import tiny
     from distill.run_setup import resolve_tokenizer
-    from distill_helpers import fixture_data
 
     cfg = tiny("sft")
     for numbers, piece in (("digits", "7"), ("decimal", ".74")):
-        data = dataclasses.replace(cfg.data, path=fixture_data(), tokenizer_numbers=numbers, tokenizer_vocab_size=700)
+        data = dataclasses.replace(cfg.data, path=fixture_data_dir, tokenizer_numbers=numbers, tokenizer_vocab_size=700)
         run = dataclasses.replace(cfg, data=data)
         tok = resolve_tokenizer(run, "tiny-teacher")
         pieces = [tok.decode([i]) for i in tok("(0.74,1.74) (2.74,3.74)", add_special_tokens=False)["input_ids"]]

@@ -5,7 +5,6 @@ Regenerate them after an intended change of the numerics with
     OMP_NUM_THREADS=1 python tests/test_train.py --regenerate-golden
 """
 import dataclasses
-import functools
 import math
 import os
 import sys
@@ -14,24 +13,34 @@ import tempfile
 import pytest
 import torch
 
-from distill_helpers import fixture_data, reference_nll, sft_run, sft_teacher, tiny_cfg
+from distill_helpers import (
+    reference_nll,
+    sft_teacher_path,
+    tiny_cfg,
+    tiny_run_cfg,
+    train_sft_teacher,
+    train_tiny_run,
+    write_fixture_data,
+)
 
 GOLDEN = os.path.join(os.path.dirname(os.path.abspath(__file__)), "golden")
 
 
-@functools.lru_cache(maxsize=None)
-def run(method: str, steps: int = 4, model: str | None = None, **overrides):
-    """A tiny run of ``steps`` steps with a checkpoint every 2 steps: (history, run dir)."""
-    from distill.trainer import train
+@pytest.fixture(scope="module")
+def run(tmp_path_factory, fixture_data_dir, sft_run_result, sft_teacher_dir):
+    """``run(method, steps=4, model=None)``: a tiny run of ``steps`` steps with a checkpoint every 2
+    steps (``distill_helpers.train_tiny_run``), a ``TinyRun`` (history, run dir), each distinct run
+    trained once in this module; the 4-step sft run of tiny-teacher is the session's ``sft_run_result``."""
+    runs = {("sft", 4, None): sft_run_result}
 
-    if method == "sft" and steps == 4 and model is None and not overrides:
-        return sft_run()
-    out = tempfile.mkdtemp(prefix=f"dd_{method}_")
-    teacher = None if method == "sft" else sft_teacher()
-    cfg = tiny_cfg(method, fixture_data(), out, teacher=teacher, steps=steps,
-                   model=model or ("tiny-student" if method != "sft" else "tiny-teacher"))
-    cfg = dataclasses.replace(cfg, checkpoint=dataclasses.replace(cfg.checkpoint, every_steps=2), **overrides)
-    return train(cfg), out
+    def get(method: str, steps: int = 4, model: str | None = None):
+        if (method, steps, model) not in runs:
+            out = str(tmp_path_factory.mktemp(f"dd_{method}_"))
+            runs[method, steps, model] = train_tiny_run(method, fixture_data_dir, out, steps=steps, model=model,
+                                                        teacher=None if method == "sft" else sft_teacher_dir)
+        return runs[method, steps, model]
+
+    return get
 
 
 def read_golden(name):
@@ -40,7 +49,7 @@ def read_golden(name):
 
 
 @pytest.mark.parametrize("method", ["sft", "gkd", "rl"])
-def test_golden_losses(method):
+def test_golden_losses(run, method):
     history, _ = run(method)
     golden = read_golden(f"{method}_tiny.txt")
     assert sorted(golden) == [1, 2, 3, 4]
@@ -48,7 +57,7 @@ def test_golden_losses(method):
         assert math.isclose(rec["loss"], golden[rec["step"]], rel_tol=1e-4, abs_tol=1e-6), (rec["step"], rec["loss"])
 
 
-def test_sft_loss_falls_and_metrics_are_logged():
+def test_sft_loss_falls_and_metrics_are_logged(run):
     history, out = run("sft", steps=8, model="tiny-student")
     losses = [r["loss"] for r in history]
     assert losses[-1] < losses[0] - 1.0, losses
@@ -60,15 +69,15 @@ def test_sft_loss_falls_and_metrics_are_logged():
     assert os.path.isfile(os.path.join(out, "epoch_2", "run_config.json"))  # 4 steps per epoch
 
 
-def val_jsd(student_dir, teacher_dir):
-    """Mean per-token JSD(beta=0.5) of student vs teacher on the held-out answers."""
+def val_jsd(student_dir, teacher_dir, data):
+    """Mean per-token JSD(beta=0.5) of student vs teacher on ``data``'s held-out answers."""
     import losses
     from distill.data import collate, load_examples
     from distill.model import CausalLM
     from distill.tokenizer import load_tokenizer
 
     tok = load_tokenizer(teacher_dir)
-    exs = load_examples(os.path.join(fixture_data(), "val.json"), tok, max_prompt_tokens=2048, max_answer_tokens=512)
+    exs = load_examples(os.path.join(data, "val.json"), tok, max_prompt_tokens=2048, max_answer_tokens=512)
     tokens, attn, comp = collate([list(e.prompt_ids) for e in exs], [list(e.answer_ids) for e in exs], 0)
     s, t = CausalLM.from_pretrained(student_dir), CausalLM.from_pretrained(teacher_dir)
     with torch.no_grad():
@@ -76,7 +85,7 @@ def val_jsd(student_dir, teacher_dir):
                                              t.hidden_states(tokens, attn)[:, :-1], t.lm_head_weight, comp[:, 1:]))
 
 
-def test_gkd_lowers_held_out_jsd_and_logs_on_policy_quantities():
+def test_gkd_lowers_held_out_jsd_and_logs_on_policy_quantities(run, fixture_data_dir, sft_teacher_dir):
     from distill.checkpoint import save_checkpoint
     from distill.config import RunConfig
     from distill.model import CausalLM
@@ -84,25 +93,26 @@ def test_gkd_lowers_held_out_jsd_and_logs_on_policy_quantities():
     from distill.tokenizer import load_tokenizer
 
     history, out = run("gkd", steps=8)
-    teacher = sft_teacher()
+    teacher = sft_teacher_dir
     init = os.path.join(out, "init")  # the same init the run started from
     vocab = CausalLM.from_pretrained(teacher).config.vocab_size
     student0 = CausalLM(model_preset("tiny-student", vocab), seed=0)
     save_checkpoint(init, model_state=student0.state_dict(), model_config=student0.config,
                     tokenizer=load_tokenizer(teacher), run_config=RunConfig())
-    before, after = val_jsd(init, teacher), val_jsd(os.path.join(out, "epoch_2"), teacher)
+    before = val_jsd(init, teacher, fixture_data_dir)
+    after = val_jsd(os.path.join(out, "epoch_2"), teacher, fixture_data_dir)
     assert after < 0.8 * before, (before, after)
     on = [r for r in history if r["on_policy"] > 0]
     assert on and all(r["logprob_gap_mean"] < 1e-4 for r in on)  # sampler == trainer (fp32)
     assert all(0.0 <= r["on_policy"] <= 1.0 for r in history)
 
 
-def test_checkpoint_loads_in_transformers_with_equal_logits():
+def test_checkpoint_loads_in_transformers_with_equal_logits(sft_teacher_dir):
     from transformers import AutoModelForCausalLM, AutoTokenizer
 
     from distill.model import CausalLM
 
-    path = sft_teacher()
+    path = sft_teacher_dir
     hf = AutoModelForCausalLM.from_pretrained(path, dtype=torch.float32).eval()
     ours = CausalLM.from_pretrained(path)
     tok = AutoTokenizer.from_pretrained(path)
@@ -114,12 +124,11 @@ def test_checkpoint_loads_in_transformers_with_equal_logits():
         == "<|im_start|>user\nx<|im_end|>\n<|im_start|>assistant\n"  # the tiny preset's qwen3_nothink
 
 
-def test_resume_equals_uninterrupted():
+def test_resume_equals_uninterrupted(run, fixture_data_dir, sft_teacher_dir, tmp_path):
     from distill.trainer import train
 
     full, out = run("gkd")
-    cfg = tiny_cfg("gkd", fixture_data(), tempfile.mkdtemp(prefix="dd_resume_"), teacher=sft_teacher(), steps=4)
-    cfg = dataclasses.replace(cfg, checkpoint=dataclasses.replace(cfg.checkpoint, every_steps=2))
+    cfg = tiny_run_cfg("gkd", fixture_data_dir, str(tmp_path / "resume"), teacher=sft_teacher_dir, steps=4)
     resumed = train(cfg, resume=os.path.join(out, "step_2"))
     assert [r["step"] for r in resumed] == [3, 4]
     for a, b in zip(full[2:], resumed):
@@ -133,20 +142,21 @@ def test_resume_equals_uninterrupted():
         train(bad, resume=os.path.join(out, "step_2"))
 
 
-def test_clear_errors(tmp_path, capsys):
+def test_clear_errors(tmp_path, capsys, fixture_data_dir, sft_teacher_dir):
     from distill.trainer import train
 
-    data = fixture_data()
+    data = fixture_data_dir
     with pytest.raises(ValueError, match="not a model directory"):
         train(tiny_cfg("gkd", data, str(tmp_path / "a"), teacher=str(tmp_path)))
     with pytest.raises(ValueError, match="needs a teacher"):
         train(tiny_cfg("rl", data, str(tmp_path / "b")))
     # a student whose tokenizer differs from the teacher's
-    other = tempfile.mkdtemp(prefix="dd_other_")
+    other = str(tmp_path / "other")
     other_cfg = tiny_cfg("sft", data, other, model="tiny-student", steps=1)
     train(dataclasses.replace(other_cfg, data=dataclasses.replace(other_cfg.data, tokenizer_vocab_size=300)))
     with pytest.raises(ValueError, match="tokenizers differ"):
-        train(tiny_cfg("gkd", data, str(tmp_path / "c"), model=os.path.join(other, "step_1"), teacher=sft_teacher()))
+        train(tiny_cfg("gkd", data, str(tmp_path / "c"), model=os.path.join(other, "step_1"),
+                       teacher=sft_teacher_dir))
     # same tokenizer, different vocab_size
     from distill.checkpoint import save_checkpoint
     from distill.config import RunConfig
@@ -154,12 +164,12 @@ def test_clear_errors(tmp_path, capsys):
     from distill.presets import model_preset
     from distill.tokenizer import load_tokenizer
 
-    vocab = CausalLM.from_pretrained(sft_teacher()).config.vocab_size
+    vocab = CausalLM.from_pretrained(sft_teacher_dir).config.vocab_size
     wide = CausalLM(model_preset("tiny-student", vocab + 64), seed=0)
     save_checkpoint(str(tmp_path / "wide"), model_state=wide.state_dict(), model_config=wide.config,
-                    tokenizer=load_tokenizer(sft_teacher()), run_config=RunConfig())
+                    tokenizer=load_tokenizer(sft_teacher_dir), run_config=RunConfig())
     with pytest.raises(ValueError, match="vocabularies differ"):
-        train(tiny_cfg("rl", data, str(tmp_path / "f"), model=str(tmp_path / "wide"), teacher=sft_teacher()))
+        train(tiny_cfg("rl", data, str(tmp_path / "f"), model=str(tmp_path / "wide"), teacher=sft_teacher_dir))
 
     import train as train_script
 
@@ -176,16 +186,16 @@ def _params(path):
     return load_file(os.path.join(path, "model.safetensors"))
 
 
-def test_global_token_normalisation_does_not_depend_on_the_split():
+def test_global_token_normalisation_does_not_depend_on_the_split(fixture_data_dir, tmp_path):
     """Same global batch, micro-batch 1 x 4 vs 2 x 2: equal under global normalisation, not under legacy."""
     from distill.trainer import train
 
     outs = {}
     for norm in ("global", "legacy"):
         for micro in (1, 2):
-            out = tempfile.mkdtemp(prefix=f"dd_split_{norm}{micro}_")
+            out = str(tmp_path / f"split_{norm}{micro}")
             # eps 1e-6: see tests/test_distributed.py (Adam amplifies summation-order rounding at eps 1e-8)
-            train(tiny_cfg("sft", fixture_data(), out, model="tiny-student", steps=2, micro_batch_size=micro,
+            train(tiny_cfg("sft", fixture_data_dir, out, model="tiny-student", steps=2, micro_batch_size=micro,
                            lr=5e-4, loss_norm=norm, eps=1e-6))
             outs[norm, micro] = _params(os.path.join(out, "step_2"))
     diff = {n: max((outs[n, 1][k] - outs[n, 2][k]).abs().max().item() for k in outs[n, 1])
@@ -193,11 +203,10 @@ def test_global_token_normalisation_does_not_depend_on_the_split():
     assert diff["global"] < 1e-6 and diff["legacy"] > 1e-5, diff
 
 
-def test_seq_kd_and_fraction_mixing_run():
+def test_seq_kd_and_fraction_mixing_run(fixture_data_dir, sft_teacher_dir, tmp_path):
     from distill.trainer import train
 
-    out = tempfile.mkdtemp(prefix="dd_seqkd_")
-    cfg = tiny_cfg("gkd", fixture_data(), out, teacher=sft_teacher(), steps=2)
+    cfg = tiny_cfg("gkd", fixture_data_dir, str(tmp_path / "seqkd"), teacher=sft_teacher_dir, steps=2)
     cfg = dataclasses.replace(cfg, gkd=dataclasses.replace(cfg.gkd, seq_kd=True, mixing="fraction", lmbda=0.25,
                                                            beta=1.0))
     history = train(cfg)
@@ -208,11 +217,11 @@ def test_seq_kd_and_fraction_mixing_run():
 
 
 @pytest.mark.gpu
-def test_bf16_mixed_precision_gkd_step_on_gpu():
+def test_bf16_mixed_precision_gkd_step_on_gpu(run, fixture_data_dir, sft_teacher_dir, tmp_path):
     from distill.trainer import train
 
-    out = tempfile.mkdtemp(prefix="dd_gpu_")
-    cfg = tiny_cfg("gkd", fixture_data(), out, teacher=sft_teacher(), steps=2)
+    out = str(tmp_path / "gpu")
+    cfg = tiny_cfg("gkd", fixture_data_dir, out, teacher=sft_teacher_dir, steps=2)
     cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, precision="auto", device="cuda"))
     history = train(cfg)
     cpu, _ = run("gkd")
@@ -223,7 +232,8 @@ def test_bf16_mixed_precision_gkd_step_on_gpu():
 
 
 @pytest.mark.parametrize("completion_only,norm", [(True, "global"), (False, "global"), (True, "sequence")])
-def test_sft_loss_is_the_mean_over_the_supervised_tokens(completion_only, norm):
+def test_sft_loss_is_the_mean_over_the_supervised_tokens(completion_only, norm, fixture_data_dir, sft_teacher_dir,
+                                                         tmp_path):
     """The first step's logged loss against a float64 reference from the starting weights: the
     answer's tokens (completion_only_loss, the default) or every token after the first (False);
     their mean over the batch (loss_norm=global) or each sequence's mean, averaged (sequence)."""
@@ -232,9 +242,9 @@ def test_sft_loss_is_the_mean_over_the_supervised_tokens(completion_only, norm):
     from distill.tokenizer import load_tokenizer
     from distill.trainer import train
 
-    start, data = sft_teacher(), fixture_data()
-    out = tempfile.mkdtemp(prefix="dd_lm_")
-    cfg = tiny_cfg("sft", data, out, model=start, steps=1, completion_only_loss=completion_only, loss_norm=norm)
+    start, data = sft_teacher_dir, fixture_data_dir
+    cfg = tiny_cfg("sft", data, str(tmp_path / "lm"), model=start, steps=1, completion_only_loss=completion_only,
+                   loss_norm=norm)
     cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, shuffle=False))
     logged = train(cfg)[0]["loss"]
 
@@ -252,18 +262,26 @@ def test_sft_loss_is_the_mean_over_the_supervised_tokens(completion_only, norm):
     assert math.isclose(logged, expected, rel_tol=1e-5), (logged, expected)
 
 
-def test_completion_only_loss_false_is_an_sft_option(tmp_path):
+def test_completion_only_loss_false_is_an_sft_option(tmp_path, fixture_data_dir, sft_teacher_dir):
     from distill.trainer import train
 
-    cfg = tiny_cfg("gkd", fixture_data(), str(tmp_path / "a"), teacher=sft_teacher(), completion_only_loss=False)
+    cfg = tiny_cfg("gkd", fixture_data_dir, str(tmp_path / "a"), teacher=sft_teacher_dir, completion_only_loss=False)
     with pytest.raises(ValueError, match="completion_only_loss=false is an sft option"):
         train(cfg)
 
 
 def regenerate_golden():
+    """The runs of ``test_golden_losses`` outside pytest: the same data (``write_fixture_data``), the same
+    4-step SFT teacher run (the sft golden) and the GKD / RL runs from its epoch_1 checkpoint."""
+    base = tempfile.mkdtemp(prefix="dd_golden_")
+    data = write_fixture_data(os.path.join(base, "data"))
+    runs = {"sft": train_sft_teacher(data, os.path.join(base, "sft"))}
+    teacher = sft_teacher_path(runs["sft"].out)
+    for method in ("gkd", "rl"):
+        runs[method] = train_tiny_run(method, data, os.path.join(base, method), teacher=teacher)
     os.makedirs(GOLDEN, exist_ok=True)
     for method in ("sft", "gkd", "rl"):
-        history, _ = run(method)
+        history = runs[method].history
         with open(os.path.join(GOLDEN, f"{method}_tiny.txt"), "w") as f:
             f.writelines(f"{r['step']} {r['loss']:.8g}\n" for r in history)
         print(method, [round(r["loss"], 6) for r in history])
