@@ -110,13 +110,14 @@ class Frames:
     grid_class: np.ndarray  # (F, M) int8: 0 none, 1 vehicle, 2 pedestrian
 
 
-def _cumtrapz(y: np.ndarray) -> np.ndarray:
-    """Cumulative trapezoid along the last axis, zero at t = 0."""
+def _cumtrapz(y: np.ndarray, i0: int = _I0) -> np.ndarray:
+    """Cumulative trapezoid along the last axis, zero at t = 0 (index ``i0``)."""
     c = np.concatenate([np.zeros(y.shape[:-1] + (1,)), np.cumsum(0.5 * (y[..., 1:] + y[..., :-1]) * DT, -1)], -1)
-    return c - c[..., _I0 : _I0 + 1]
+    return c - c[..., i0 : i0 + 1]
 
 
-def _ego(rng, f: int):
+def _ego(rng, f: int, grid: np.ndarray = _T, i0: int = _I0):
+    """Ego motion on the time grid ``grid`` (step DT, t = 0 at ``i0``); the draws do not depend on the grid."""
     kind = rng.choice(len(MANOEUVRES), size=f, p=_MANOEUVRE_P)
     is_ = {m: kind == i for i, m in enumerate(MANOEUVRES)}
     v0 = rng.uniform(1.5, 16.0, f)
@@ -133,10 +134,10 @@ def _ego(rng, f: int):
     a_f = np.where(is_["stand"], np.where(pull_away, rng.uniform(0.5, 2.5, f), 0.0), a_f)
     wide = rng.random(f) < 0.12
     a_f = np.where(wide, rng.uniform(-4.0, 3.0, f), a_f)
-    t = _T[None]
+    t = grid[None]
     v = np.where(t <= 0, v0[:, None] + a_h[:, None] * t, v0[:, None] + a_f[:, None] * t)
     v = np.clip(v, 0.0, 20.0)  # (F, 101)
-    s = _cumtrapz(v)  # arc length, 0 at t = 0
+    s = _cumtrapz(v, i0)  # arc length, 0 at t = 0
 
     kappa = rng.normal(0.0, 0.0015, f)[:, None] + 0 * s  # (F, 101)
     turn = is_["turn_left"] | is_["turn_right"]
@@ -152,7 +153,7 @@ def _ego(rng, f: int):
     stop_rate = v_stop / rng.uniform(1.5, 2.9, f)[:, None]
     v = np.where(yield_stop[:, None] & (t > 0), np.clip(v0[:, None] - stop_rate * t, 0.0, 20.0), v)
     a_f = np.where(yield_stop, -stop_rate[:, 0], a_f)
-    s = _cumtrapz(v)
+    s = _cumtrapz(v, i0)
     in_turn = turn[:, None] & (s >= s_turn) & (s < s_turn + arc)
     kappa = np.where(in_turn, sign / radius, kappa)
     lane = is_["lane_left"] | is_["lane_right"]
@@ -163,15 +164,19 @@ def _ego(rng, f: int):
     pulse = sign * 2 * np.pi * shift / length**2 * np.sin(2 * np.pi * u)
     kappa = np.where(lane[:, None] & (u >= 0) & (u < 1), pulse, kappa)
 
-    theta = _cumtrapz(kappa * v)  # heading, 0 at t = 0, positive = left
-    x = _cumtrapz(-np.sin(theta) * v)
-    y = _cumtrapz(np.cos(theta) * v)
-    pos = np.stack([x, y], -1)  # (F, 101, 2)
+    theta = _cumtrapz(kappa * v, i0)  # heading, 0 at t = 0, positive = left
+    x = _cumtrapz(-np.sin(theta) * v, i0)
+    y = _cumtrapz(np.cos(theta) * v, i0)
+    pos = np.stack([x, y], -1)  # (F, len(grid), 2)
     return pos, v, s, kappa, a_f, a_h
 
 
-def _objects(rng, f: int, m: int, v0, s_ego):
-    """Object slots (F, M): class, role, box at t = 0 and true (unmasked) positions at t = 0..3."""
+def _objects(rng, f: int, m: int, v0, s_ego, times=None):
+    """Object slots (F, M): class, role, box at t = 0 and true (unmasked) positions at ``times``.
+
+    ``times`` defaults to t = 0, 0.5, ..., 3 s; ``s_ego`` is the ego's arc length at those times (the
+    lead copies it). The draws do not depend on ``times``.
+    """
     density = rng.choice([6.0, 14.0, 26.0], size=f, p=[0.3, 0.45, 0.25])
     count = np.minimum(rng.poisson(density), m)
     active = np.arange(m)[None] < count[:, None]
@@ -222,11 +227,11 @@ def _objects(rng, f: int, m: int, v0, s_ego):
     y = np.where(lead, 2.04 + wlh[..., 1] / 2 + 2.0 + v0[:, None] * uni(0.6, 2.0) + uni(0.0, 1.5), y)
     yaw = np.where(lead, rng.normal(0.0, 0.02, (f, m)), yaw)
 
-    t = np.arange(7) * 0.5  # (7,)
+    t = np.arange(7) * 0.5 if times is None else np.asarray(times, np.float64)  # (7,) by default
     dist = speed[..., None] * t  # (F, M, 7) distance along the heading
     dist = np.where(lead[..., None], s_ego[:, None, :] * uni(0.85, 1.15)[..., None], dist)
     heading = np.stack([-np.sin(yaw), np.cos(yaw)], -1)  # (F, M, 2)
-    pos = np.stack([x, y], -1)[:, :, None] + dist[..., None] * heading[:, :, None]  # (F, M, 7, 2)
+    pos = np.stack([x, y], -1)[:, :, None] + dist[..., None] * heading[:, :, None]  # (F, M, T, 2)
     return active, cls, wlh, yaw, pos
 
 
@@ -317,6 +322,163 @@ def generate_frames(num: int, seed: int, *, max_objects: int = 32) -> Frames:
         out_valid[i, 1:, :n] = fmask[i, k].T
         out_class[i, :n] = grid_of[cls[i, k]]
     return Frames(tokens, records, fut[:, 1:].copy(), out_boxes, out_valid, out_class)
+
+
+EPISODE_DT = 0.1  # s, the time step of an episode's arrays (and of the closed-loop simulation)
+_EP_HALF = 5  # EPISODE_DT steps per 0.5 s
+_EP_I0 = 20  # index of t = 0 (the arrays start at t = -2 s)
+
+
+@dataclass
+class Episode:
+    """One closed-loop episode in a global frame: the ego frame of t = 0 (x right, y forward, yaw 0 =
+    facing +y, positive yaw = left, the heading vector is (-sin yaw, cos yaw)).
+
+    Arrays are sampled every ``dt`` (0.1 s) on ``t`` = -2 s ... duration + 3 s; index ``i0`` is t = 0.
+    Objects are non-reactive: they replay their motion whatever the ego does.
+    """
+
+    token: str
+    manoeuvre: str
+    duration: float  # s simulated (the arrays cover 3 s more, for the last prompt's future)
+    t: np.ndarray  # (S,) times
+    ego_xy: np.ndarray  # (S, 2) expert positions
+    ego_yaw: np.ndarray  # (S,) expert heading
+    ego_speed: np.ndarray  # (S,) expert speed, m/s
+    names: np.ndarray  # (M,) nuScenes class names as the records print them
+    obj_wlh: np.ndarray  # (M, 3) box size
+    obj_z: np.ndarray  # (M,) box centre height
+    obj_yaw: np.ndarray  # (M,) heading (constant: objects move along it)
+    obj_xy: np.ndarray  # (M, S, 2) box centres
+    obj_valid: np.ndarray  # (M, S) bool: the object is annotated at that step
+    dt: float = EPISODE_DT
+    i0: int = _EP_I0
+
+    @property
+    def num_steps(self) -> int:
+        """Simulated steps after t = 0 (the simulation covers indices i0 ... i0 + num_steps)."""
+        return int(round(self.duration / self.dt))
+
+
+def generate_episodes(num: int, seed: int, *, duration: float = 8.0, max_objects: int = 32,
+                      margin: float = 0.25) -> list[Episode]:
+    """``num`` closed-loop episodes of ``duration`` s from the frames' generative model.
+
+    The ego's manoeuvre mix, speed and curvature model and the objects' placement and motion are
+    those of ``generate_frames`` (module docstring), drawn over t = -2 ... duration + 3 s on the same
+    0.05 s integration grid, then sampled every 0.1 s. A separate random stream (``seed``) is used, so
+    the frame datasets are unaffected. Objects whose box overlaps (by ``margin`` m) the expert's
+    oriented ego box (centre 0.5 m ahead of the position) at any step of [0, duration], or an earlier
+    object at t = 0, are removed, so the expert never collides. 5% of the objects stop being
+    annotated at a random time and 2% within the first second (validity is a prefix in time).
+    """
+    if num < 0 or max_objects < 1 or duration <= 0:
+        raise ValueError(f"num >= 0, max_objects >= 1 and duration > 0 required, got {num}, {max_objects}, {duration}")
+    if abs(duration / EPISODE_DT - round(duration / EPISODE_DT)) > 1e-9:
+        raise ValueError(f"duration must be a multiple of {EPISODE_DT} s, got {duration}")
+    rng = np.random.default_rng([seed, 2026, 8])
+    f, m = num, max_objects
+    raw = rng.bytes(16 * f).hex()
+    tokens = [raw[32 * i : 32 * (i + 1)] for i in range(f)]
+    n_after = 2 * int(round((duration + 3.0) / EPISODE_DT))  # 0.05 s steps after t = 0
+    grid = np.arange(-_I0, n_after + 1) * DT
+    pos, v, s, kappa, a_f, a_h = _ego(rng, f, grid, _I0)
+    kind = _manoeuvre_of(kappa, v, a_f)
+    theta = _cumtrapz(kappa * v, _I0)
+    sub = np.arange(0, grid.size, 2)  # every 0.1 s; t = 0 at index 20
+    t = grid[sub]
+    xy, yaw_e, speed = pos[:, sub], theta[:, sub], v[:, sub]
+    active, cls, wlh, yaw, opos = _objects(rng, f, m, v[:, _I0], s[:, sub], t)  # opos (F, M, S, 2)
+
+    n_sim = int(round(duration / EPISODE_DT))
+    steps = np.arange(_EP_I0, _EP_I0 + n_sim + 1)
+    heading = np.stack([-np.sin(yaw_e[:, steps]), np.cos(yaw_e[:, steps])], -1)  # (F, K, 2)
+    ctr = xy[:, steps] + 0.5 * heading
+    eb = np.concatenate([ctr, np.full(ctr.shape[:2] + (1,), 1.85), np.full(ctr.shape[:2] + (1,), 4.084),
+                         yaw_e[:, steps, None]], -1)  # (F, K, 5)
+    sizes = np.broadcast_to(wlh[:, :, None, :2], (f, m, steps.size, 2))
+    obox = np.concatenate([opos[:, :, steps], sizes, np.broadcast_to(yaw[:, :, None, None], (f, m, steps.size, 1))], -1)
+    fa, ma = np.nonzero(active)
+    hit = rectangles_overlap(obox[fa, ma], eb[fa], margin)  # (K_active, steps)
+    keep = np.zeros((f, m), bool)
+    keep[fa, ma] = ~hit.any(-1)
+    ii, jj = np.tril_indices(m, -1)
+    pf, pp = np.nonzero(keep[:, ii] & keep[:, jj])
+    clash = rectangles_overlap(obox[pf, ii[pp], 0], obox[pf, jj[pp], 0], 0.05)
+    keep[pf[clash], ii[pp][clash]] = False
+
+    u = rng.random((f, m))
+    t_end = np.where(u < 0.02, rng.uniform(0.0, 1.0, (f, m)),
+                     np.where(u < 0.07, rng.uniform(0.0, duration + 3.0, (f, m)), np.inf))
+    valid = t[None, None, :] <= t_end[..., None] + 1e-9  # (F, M, S)
+    z = rng.normal(-0.9, 0.3, (f, m))
+    out = []
+    for i, tok in enumerate(tokens):
+        k = np.nonzero(keep[i])[0]
+        out.append(Episode(
+            token=tok, manoeuvre=MANOEUVRES[kind[i]], duration=float(duration), t=t.copy(),
+            ego_xy=xy[i].copy(), ego_yaw=yaw_e[i].copy(), ego_speed=speed[i].copy(),
+            names=np.array([CLASSES[_CLASS_NAMES[j]][0] for j in cls[i, k]], dtype="<U40"),
+            obj_wlh=wlh[i, k].copy(), obj_z=z[i, k] + wlh[i, k, 2] / 2, obj_yaw=yaw[i, k].copy(),
+            obj_xy=opos[i, k].copy(), obj_valid=valid[i, k].copy()))
+    return out
+
+
+def _manoeuvre_of(kappa, v, a_f) -> np.ndarray:
+    """A coarse label of the drawn motion (for reports): index into MANOEUVRES."""
+    turn = np.abs(kappa).max(-1) > 1 / 30
+    left = (kappa * v).sum(-1) > 0
+    lane = (np.abs(kappa).max(-1) > 0.004) & ~turn
+    standing = v.max(-1) < 0.5
+    stop = (v[:, -1] < 0.05) & ~standing
+    k = np.full(kappa.shape[0], MANOEUVRES.index("cruise"))
+    k = np.where(lane, np.where(left, 3, 4), k)
+    k = np.where(turn, np.where(left, 5, 6), k)
+    k = np.where(stop & ~turn & ~lane, 1, k)
+    return np.where(standing, 0, k)
+
+
+def episode_first_frame(ep: Episode) -> dict:
+    """The open-loop frame record of the episode at t = 0 (cached_nuscenes_info layout, float32).
+
+    Built directly from the arrays (the global frame is the ego frame of t = 0), with the state
+    rules of ``planning_eval.closed_loop`` (velocity (0, v) along the heading; CAN bus =
+    (longitudinal acceleration, v * yaw rate); yaw rate and acceleration as backward differences over
+    one step; curvature = yaw rate / v, 0 below 0.1 m/s) and no sensor noise.
+    """
+    i0, h = ep.i0, _EP_HALF
+    his = ep.ego_xy[i0 - 4 * h : i0 + 1 : h].astype(np.float32)
+    fut = ep.ego_xy[i0 : i0 + 6 * h + 1 : h].astype(np.float32)
+    if np.any(np.abs(fut[:, 0]) >= 2.0) and fut[-1, 0] == 0:
+        fut[-1, 0] = np.float32(0.01)
+    v = ep.ego_speed[i0]
+    yaw_rate = (ep.ego_yaw[i0] - ep.ego_yaw[i0 - 1]) / ep.dt
+    acc = (ep.ego_speed[i0] - ep.ego_speed[i0 - 1]) / ep.dt
+    kappa = yaw_rate / v if v > 0.1 else 0.0
+    lcf = np.array([0.0, v, acc, v * yaw_rate, yaw_rate, 4.084, 1.85, v, kappa], np.float32)
+    cmd = np.zeros(3, np.float32)
+    cmd[0 if fut[-1, 0] >= 2.0 else 1 if fut[-1, 0] <= -2.0 else 2] = 1
+    k = np.nonzero(ep.obj_valid[:, i0])[0]
+    n = k.size
+    pts = ep.obj_xy[k, i0 : i0 + 6 * h + 1 : h]  # (n, 7, 2)
+    mask = ep.obj_valid[k, i0 + h : i0 + 6 * h + 1 : h]  # (n, 6)
+    boxes = np.zeros((n, 7), np.float32)
+    boxes[:, :2] = pts[:, 0]
+    boxes[:, 2] = ep.obj_z[k]
+    boxes[:, 3:6] = ep.obj_wlh[k]
+    boxes[:, 6] = ep.obj_yaw[k]
+    return {
+        "gt_boxes": boxes,
+        "gt_names": ep.names[k],
+        "gt_agent_fut_trajs": (np.diff(pts, axis=1) * mask[..., None]).reshape(n, 12).astype(np.float32),
+        "gt_agent_fut_masks": mask.astype(np.float32),
+        "gt_ego_his_trajs": his,
+        "gt_ego_his_diff": np.diff(his, axis=0),
+        "gt_ego_fut_trajs": fut,
+        "gt_ego_fut_diff": np.diff(fut, axis=0),
+        "gt_ego_fut_cmd": cmd,
+        "gt_ego_lcf_feat": lcf,
+    }
 
 
 _WINDOWS = np.array([3, 5, 7, 9, 13, 17, 25, 35, 51, 75])  # odd window sizes (cells) a box is tested on
