@@ -5,6 +5,7 @@
   python eval.py compare  --pred teacher=T.pkl --pred gkd=G.pkl --gt DIR/gt [--out rows.json]
   python eval.py generate --checkpoint CKPT --data DIR --split val --out DIR [--max-new-tokens 512]
   python eval.py figure   --data DIR (--token TOKEN | --auto turn) --pred NAME=PRED.pkl ... --out fig.png
+  python eval.py closed-loop (--checkpoint CKPT | --baseline NAME) --episodes N --out DIR
 
 Every pickle (predictions, cached_nuscenes_info.pkl, the gt/ files) is read by a restricted unpickler
 that admits only numpy arrays and builtin containers: a pickle referring to anything else (a function,
@@ -35,6 +36,23 @@ def _compare(args):
 
     return compare_command(pred=args.pred, data=args.data, gt=args.gt, out=args.out,
                            collision_method=args.collision_method)
+
+
+def _closed_loop(args):
+    from distill.closed_loop import closed_loop  # the model planner lives in distill
+
+    result = closed_loop(out=args.out, checkpoint=args.checkpoint, baseline=args.baseline, episodes=args.episodes,
+                         seed=args.seed, duration=args.duration, replan_every=args.replan_every,
+                         max_new_tokens=args.max_new_tokens, batch_size=args.batch_size, device=args.device)
+    agg = result["aggregate"]
+    keys = ("collision_rate", "progress", "final_displacement_m", "max_lateral_deviation_m", "comfortable_rate",
+            "parse_failure_rate")
+    print("| " + " | ".join(keys) + " |\n|" + "---|" * len(keys))
+    print("| " + " | ".join("-" if agg[k] is None else f"{agg[k]:.3f}" for k in keys) + " |")
+    import json
+
+    print(json.dumps({k: agg[k] for k in keys}))
+    return result
 
 
 def _figure(args):
@@ -97,13 +115,32 @@ def build_parser() -> argparse.ArgumentParser:
                    help="prediction pickle (as for score: numpy arrays and builtin containers only)")
     f.add_argument("--out", required=True)
     f.set_defaults(handler="figure")
+
+    from planning_eval.closed_loop import PLANNERS
+
+    cl = sub.add_parser("closed-loop", help="drive synthetic episodes with a checkpoint or a baseline "
+                                            "(planning_eval.closed_loop): collisions, progress, drift, comfort")
+    who = cl.add_mutually_exclusive_group(required=True)
+    who.add_argument("--checkpoint")
+    who.add_argument("--baseline", choices=sorted(PLANNERS), help="expert is the expert's replay")
+    cl.add_argument("--episodes", type=int, default=32)
+    cl.add_argument("--seed", type=int, default=0, help="seed of planning_eval.synthetic.generate_episodes")
+    cl.add_argument("--duration", type=float, default=8.0, help="seconds driven per episode")
+    cl.add_argument("--replan-every", type=float, default=1.0, help="seconds between planner calls (x 0.1 s)")
+    cl.add_argument("--max-new-tokens", type=int, default=512)
+    cl.add_argument("--batch-size", type=int, default=16)
+    cl.add_argument("--device", default=None, help="cuda / cpu (default: cuda when available)")
+    cl.add_argument("--out", required=True, help="folder for closed_loop.json and closed_loop.png")
+    cl.set_defaults(handler="closed_loop")
     return p
 
 
 def main(argv=None):
     """Parse ``argv`` and run the subcommand; the packages take its options as keyword arguments."""
     args = build_parser().parse_args(argv)
-    return {"generate": _generate, "score": _score, "compare": _compare, "figure": _figure}[args.handler](args)
+    handlers = {"generate": _generate, "score": _score, "compare": _compare, "figure": _figure,
+                "closed_loop": _closed_loop}
+    return handlers[args.handler](args)
 
 
 if __name__ == "__main__":

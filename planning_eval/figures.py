@@ -109,3 +109,36 @@ def plot_frame(record: dict, predictions: Mapping[str, np.ndarray], out_path, *,
     with atomic_path(out_path) as tmp:
         fig.savefig(tmp, bbox_inches="tight", format=(out_path.suffix[1:] or "png"))
     return scores
+
+
+def plot_closed_loop(episodes, paths: Mapping, out_path, *, max_episodes: int = 4) -> None:
+    """Bird's-eye view of closed-loop episodes: the expert's path (black) and each planner's driven
+    path (``paths[name]``: (E, S, 2) global positions from ``closed_loop.run_closed_loop``), the
+    objects' boxes at t = 0 (grey), one panel per episode; metres, x right, y forward at t = 0."""
+    from matplotlib.figure import Figure
+
+    episodes = list(episodes)[:max_episodes]
+    if not episodes:
+        raise ValueError("no episode to plot")
+    fig = Figure(figsize=(4 * len(episodes), 5))
+    for k, ep in enumerate(episodes):
+        ax = fig.add_subplot(1, len(episodes), k + 1)
+        i0 = ep.i0
+        for m in range(len(ep.names)):
+            if ep.obj_valid[m, i0]:
+                (x, y), (w, length) = ep.obj_xy[m, i0], ep.obj_wlh[m, :2]
+                corners = box_corners(np.array([x, y, w, length, float(ep.obj_yaw[m])]))  # (4, 2)
+                ax.fill(corners[:, 0], corners[:, 1], color="0.8", zorder=1)
+        ax.plot(*ep.ego_xy[i0:].T, color="black", linewidth=2, label="expert", zorder=2)
+        for j, (name, xy) in enumerate(paths.items()):
+            ax.plot(*np.asarray(xy)[k, i0:].T, color=_COLOURS[j % len(_COLOURS)], linewidth=1.5, label=name, zorder=3)
+        ax.set_aspect("equal")
+        ax.set_title(f"{ep.manoeuvre} ({ep.duration:g} s)", fontsize=9)
+        ax.set_xlabel("x (m, right)")
+        ax.grid(True, linewidth=0.3)
+        if k == 0:
+            ax.set_ylabel("y (m, forward)")
+            ax.legend(loc="lower right", fontsize=8)
+    out_path = Path(out_path)
+    with atomic_path(out_path) as tmp:
+        fig.savefig(tmp, bbox_inches="tight", format="png")
