@@ -3,7 +3,7 @@ PYTHON ?= python
 # The CPU build of torch lies on the local disk; a bare `pip install torch` would pull a CUDA build.
 TORCH_SPEC ?= torch==2.13.0
 
-.PHONY: install test lint mini smoke bench
+.PHONY: install test lint mini smoke bench gpu-check
 
 install:
 	$(PYTHON) -m pip install -q $(TORCH_SPEC)
@@ -21,3 +21,8 @@ mini: install
 
 smoke: install
 	OMP_NUM_THREADS=2 $(PYTHON) -m distill.pipeline --recipe smoke --out runs/smoke
+
+# The GPU acceptance check (bench/gpu_check.py, ~5-8 min on one H100 / H200; on a CPU it runs its stand-ins).
+# TORCH_SPEC=torch keeps a CUDA build of torch that is already installed.
+gpu-check: install
+	$(PYTHON) bench/gpu_check.py --out runs/gpu_check
