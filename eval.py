@@ -21,7 +21,7 @@ def _generate(args):
 
     return evaluate_main(checkpoint=args.checkpoint, data=args.data, split=args.split, out=args.out,
                          max_new_tokens=args.max_new_tokens, batch_size=args.batch_size, limit=args.limit,
-                         device=args.device)
+                         device=args.device, cuda_graph=args.cuda_graph)
 
 
 def _score(args):
@@ -103,6 +103,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--batch-size", type=int, default=16)
     g.add_argument("--limit", type=int, default=None)
     g.add_argument("--device", default=None, help="cuda / cpu (default: cuda when available)")
+    g.add_argument("--cuda-graph", action=argparse.BooleanOptionalAction, default=None,
+                   help="replay the decode step as CUDA graphs (default: on when the device is CUDA)")
     g.set_defaults(handler="generate")
 
     f = sub.add_parser("figure", help="qualitative plot of one frame: GT vs each model")

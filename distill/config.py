@@ -221,6 +221,8 @@ class SamplingConfig:
     """Tokens a rollout may add; a row that reaches it is supervised whole."""
     per_example_seed: bool = True
     """Seed each row's rollout from (seed, step, example): tokens independent of batching and ranks."""
+    cuda_graph: Optional[bool] = None
+    """Replay the rollouts' decode step as CUDA graphs (rollout.GraphPool); None: on when the device is CUDA."""
 
     def __post_init__(self) -> None:
         _check_positive("sampling", "temperature", self.temperature)
@@ -454,7 +456,7 @@ def format_config(cfg: RunConfig) -> str:
 
 
 # Fields that may differ between a run and its resumption.
-_RESUME_FREE = {"out", "log.every_steps", "log.tqdm", "log.token_metrics"}
+_RESUME_FREE = {"out", "log.every_steps", "log.tqdm", "log.token_metrics", "sampling.cuda_graph"}
 
 
 def config_diff(a: RunConfig, b: RunConfig, ignore=_RESUME_FREE) -> list[str]:

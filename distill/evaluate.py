@@ -8,7 +8,9 @@ pipeline calls ``evaluate_checkpoint``):
   2. Decoding is greedy (``rollout.generate``, temperature 0), ``max_new_tokens`` 512 by default,
      stopping at ``<|im_end|>`` / ``<|endoftext|>``. Prompts are sorted by length and batched so
      rows of a batch need little padding; the sampler is batch invariant, so the answers do not
-     depend on the batch size.
+     depend on the batch size. ``cuda_graph`` (None: on for a CUDA model) replays the decode step
+     as CUDA graphs, kept across the batches in the model's ``rollout.GraphPool`` (one graph per
+     batch size and cache bucket: sorted prompts visit each bucket once).
   3. Each answer is parsed by the strict parser (``planning_eval.parse_trajectory``); a frame that
      fails is a format error (counted, never dropped). The lenient parse is recorded beside it and
      scored separately (``metrics_lenient.json``; docs/data_format.md).
@@ -48,19 +50,22 @@ def gt_dir_for(data_dir: str | os.PathLike, split: str) -> Path:
 
 
 def generate_answers(model, tokenizer, prompts: list[str], *, max_new_tokens: int = 512,
-                     batch_size: int = 16, progress: bool = True, desc: str = "generate") -> list[str]:
-    """Greedy answers (decoded, EOS stripped) for prompt texts, in the input order."""
+                     batch_size: int = 16, progress: bool = True, desc: str = "generate",
+                     cuda_graph: bool | None = None) -> list[str]:
+    """Greedy answers (decoded, EOS stripped) for prompt texts, in the input order. ``cuda_graph``:
+    ``rollout.generate``'s, None = on when the model is on a CUDA device."""
     from tqdm.auto import tqdm
 
     ids = tokenizer(prompts, add_special_tokens=False)["input_ids"]
     order = sorted(range(len(ids)), key=lambda i: len(ids[i]))
     eos, pad = eos_token_ids(tokenizer), pad_token_id(tokenizer)
+    cuda_graph = rollout.resolve_cuda_graph(cuda_graph, next(model.parameters()).device)
     answers: list[str | None] = [None] * len(ids)
     bar = tqdm(total=len(ids), desc=desc, disable=not progress, leave=False)
     for start in range(0, len(order), batch_size):
         rows = order[start:start + batch_size]
         out = rollout.generate(model, [ids[i] for i in rows], max_new_tokens=max_new_tokens,
-                               temperature=0.0, eos_token_ids=eos, pad_token_id=pad)
+                               temperature=0.0, eos_token_ids=eos, pad_token_id=pad, cuda_graph=cuda_graph)
         for i, completion in zip(rows, out.completions):
             if completion and completion[-1] in eos:
                 completion = completion[:-1]
@@ -72,9 +77,11 @@ def generate_answers(model, tokenizer, prompts: list[str], *, max_new_tokens: in
 
 def evaluate_checkpoint(checkpoint: str | os.PathLike, data_dir: str | os.PathLike, split: str,
                         out_dir: str | os.PathLike, *, max_new_tokens: int = 512, batch_size: int = 16,
-                        limit: int | None = None, device: str | None = None, progress: bool = True) -> dict:
+                        limit: int | None = None, device: str | None = None, progress: bool = True,
+                        cuda_graph: bool | None = None) -> dict:
     """Generate, parse and score one checkpoint on ``DATA/<split>.json``; returns the metrics dict
-    (with ``"checkpoint"``, ``"split"`` and ``"generate_seconds"`` added)."""
+    (with ``"checkpoint"``, ``"split"`` and ``"generate_seconds"`` added). ``cuda_graph``: None =
+    CUDA graphs on when ``device`` is CUDA (``generate_answers``)."""
     data_dir, out_dir = Path(data_dir), Path(out_dir)
     for name, value in (("limit", limit), ("batch_size", batch_size), ("max_new_tokens", max_new_tokens)):
         if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
@@ -97,7 +104,8 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, data_dir: str | os.PathLi
 
     t0 = time.perf_counter()
     answers = generate_answers(model, tokenizer, prompts, max_new_tokens=max_new_tokens,
-                               batch_size=batch_size, progress=progress, desc=f"eval {Path(checkpoint).name}")
+                               batch_size=batch_size, progress=progress, desc=f"eval {Path(checkpoint).name}",
+                               cuda_graph=cuda_graph)
     seconds = time.perf_counter() - t0
 
     strict = {r["token"]: planning_eval.parse_trajectory(a) for r, a in zip(records, answers)}
@@ -121,11 +129,12 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, data_dir: str | os.PathLi
 
 def main(*, checkpoint: str | os.PathLike, data: str | os.PathLike, out: str | os.PathLike, split: str = "val",
          max_new_tokens: int = 512, batch_size: int = 16, limit: int | None = None,
-         device: str | None = None) -> dict:
+         device: str | None = None, cuda_graph: bool | None = None) -> dict:
     """``eval.py generate``: ``evaluate_checkpoint`` with ``eval.py``'s options as keyword
-    arguments, then the metrics table and one JSON line (n_frames, format_errors, l2_per_step)."""
+    arguments (``cuda_graph``: None = on for CUDA), then the metrics table and one JSON line
+    (n_frames, format_errors, l2_per_step)."""
     metrics = evaluate_checkpoint(checkpoint, data, split, out, max_new_tokens=max_new_tokens,
-                                  batch_size=batch_size, limit=limit, device=device)
+                                  batch_size=batch_size, limit=limit, device=device, cuda_graph=cuda_graph)
     print(format_table({Path(checkpoint).name: metrics}))
     print(json.dumps({k: metrics[k] for k in ("n_frames", "format_errors", "l2_per_step")}))
     return metrics

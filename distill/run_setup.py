@@ -103,7 +103,8 @@ def build_student(cfg: RunConfig, student_source: str, tokenizer, teacher_vocab:
 
 
 def load_teacher(cfg: RunConfig, device: torch.device, dtype: torch.dtype) -> CausalLM:
-    """Frozen teacher in eval mode (bf16 on GPU under mixed precision)."""
+    """Frozen teacher in eval mode on ``device`` (bf16 under mixed precision; the trainer loads it
+    on the CPU when it shards it with FSDP, which then moves each rank's shards to the GPU)."""
     path = _check_teacher_path(cfg.model.teacher)
     teacher = CausalLM.from_pretrained(path, dtype=dtype, device=device)
     teacher.eval().requires_grad_(False)

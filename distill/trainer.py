@@ -7,7 +7,9 @@ docs/method.md):
   2. ``rollout``: gather the student's full weights once into an inference copy (FSDP: one
      all-gather per unit; a bf16 copy under mixed precision; the student itself on fp32 CPU), then
      sample each on-policy row from its prompt in inference mode with the explicit sampling config.
-     ``gkd.seq_kd`` samples the teacher for the off-policy rows.
+     ``gkd.seq_kd`` samples the teacher for the off-policy rows. On CUDA the decode step replays
+     CUDA graphs (``sampling.cuda_graph``, None = on for CUDA) kept across steps in each model's
+     ``rollout.GraphPool``: valid because new weights are copied INTO the same parameters.
   3. ``micro_batches``: each row is its prompt followed by its completion (sampled, or the dataset's
      answer), right-padded; ``normalisation`` counts the supervised tokens and the sequences of the
      whole step (all micro-batches and ranks) and picks the loss's denominator (``train.loss_norm``).
@@ -133,7 +135,7 @@ class Run:
     tokenizer: object
     student: CausalLM
     teacher: CausalLM | None
-    infer: CausalLM | None  # the student's inference copy (FSDP or bf16), None: sample the student itself
+    infer: CausalLM | None  # the student's inference copy (FSDP or bf16; only if the method samples), None: the student
     teacher_infer: CausalLM | None  # the teacher's (gathered under teacher_fsdp + seq_kd)
     use_autocast: bool
     eos: tuple[int, ...]
@@ -190,6 +192,16 @@ def _resume_checkpoint(cfg: RunConfig, resume: str | None) -> str | None:
     return ckpt
 
 
+def _shard(model: CausalLM, d: dd.Dist, **options) -> CausalLM:
+    """FSDP2-shard a model built or loaded on the CPU: fully_shard moves each unit's states to the
+    mesh's device (the rank's GPU under nccl) as it shards them, so the GPU holds the rank's shards
+    plus one unit's full weights at a time, never the whole model (``.to(device)`` before sharding
+    would). The RoPE frequencies are then computed on the device, as ``.to(device)`` does."""
+    dd.shard_model(model, **options)
+    model.inv_freq = model._inv_freq(d.device)
+    return model
+
+
 def setup(cfg: RunConfig, *, resume: str | None = None, overwrite: bool = False,
           allow_data_change: bool = False) -> Run:
     """The run directory, tokenizer, models, data, optimizer and (with ``resume``) the restored state."""
@@ -197,6 +209,9 @@ def setup(cfg: RunConfig, *, resume: str | None = None, overwrite: bool = False,
     m = method(cfg.method)
     d = dd.setup(None if cfg.model.device == "auto" else cfg.model.device)
     dtype = compute_dtype(cfg, d.device)
+    if cfg.sampling.cuda_graph and d.device.type != "cuda":
+        raise ValueError(f"sampling.cuda_graph=true needs a CUDA device, the run's device is {d.device} "
+                         "(leave it unset: CUDA graphs are on exactly when the device is CUDA)")
     torch.manual_seed(cfg.seed)
     ckpt = _resume_checkpoint(cfg, resume)
     log = print if d.is_main else (lambda *_: None)
@@ -217,13 +232,20 @@ def setup(cfg: RunConfig, *, resume: str | None = None, overwrite: bool = False,
         tokenizer = resolve_tokenizer(cfg, source, log=log)
     teacher = None
     if m.needs_teacher:
-        teacher = load_teacher(cfg, d.device, dtype)
-        if cfg.model.teacher_fsdp and d.enabled:
-            dd.shard_model(teacher)
-    student = build_student(cfg, source, tokenizer, teacher.config.vocab_size if teacher else None).to(d.device)
+        shard_teacher = cfg.model.teacher_fsdp and d.enabled
+        teacher = load_teacher(cfg, torch.device("cpu") if shard_teacher else d.device, dtype)
+        if shard_teacher:
+            _shard(teacher, d)
+    student = build_student(cfg, source, tokenizer, teacher.config.vocab_size if teacher else None)
     if d.enabled:
-        dd.shard_model(student, param_dtype=dtype if dtype != torch.float32 else None)
-    infer = _inference_copy(student, d.device, dtype) if (d.enabled or dtype != torch.float32) else None
+        _shard(student, d, param_dtype=dtype if dtype != torch.float32 else None)
+    else:
+        student = student.to(d.device)
+    # The student's inference copy (FSDP: gathered weights; bf16: a bf16 copy) exists only when the
+    # method samples; the teacher's only when it samples under teacher_fsdp (gkd.seq_kd).
+    samples = m.on_policy != "never"
+    infer = (_inference_copy(student, d.device, dtype) if samples and (d.enabled or dtype != torch.float32)
+             else None)
     teacher_infer = (_inference_copy(teacher, d.device, dtype) if teacher is not None and cfg.gkd.seq_kd
                      and cfg.model.teacher_fsdp and d.enabled else teacher)
 
@@ -292,6 +314,7 @@ def rollout_phase(run: Run, step: int, mbs: list[list[Row]]) -> dict[int, tuple[
     gen.eval()
     if run.teacher_infer is not run.teacher and need_kd:
         dd.gather_for_inference(run.teacher, run.teacher_infer)
+    cuda_graph = rollout.resolve_cuda_graph(samp.cuda_graph, d.device)  # None: on for CUDA
     with torch.inference_mode():
         for model, rows, salt in ((gen, on_rows, STUDENT_ROLLOUT_SALT), (run.teacher_infer, kd_rows,
                                                                          TEACHER_ROLLOUT_SALT)):
@@ -302,7 +325,8 @@ def rollout_phase(run: Run, step: int, mbs: list[list[Row]]) -> dict[int, tuple[
                     else derive_seed(cfg.seed, SHARED_SEED_SALT, step, d.rank, salt))
             ro = rollout.generate(model, [list(run.examples[r.example].prompt_ids) for r in rows],
                                   max_new_tokens=samp.max_new_tokens, temperature=samp.temperature, top_p=samp.top_p,
-                                  top_k=samp.top_k, eos_token_ids=run.eos, pad_token_id=run.pad, seed=seed)
+                                  top_k=samp.top_k, eos_token_ids=run.eos, pad_token_id=run.pad, seed=seed,
+                                  cuda_graph=cuda_graph)
             for b, r in enumerate(rows):
                 keep = ro.completion_mask[b]
                 sampled[r.position] = (ro.tokens[b][keep].tolist(), ro.logprobs[b][keep].tolist())

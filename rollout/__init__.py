@@ -2,10 +2,12 @@
 
 ``rollout.generate(model, prompts, *, max_new_tokens, ...) -> rollout.Rollout``. The forward
 contract a model must implement is documented in ``rollout/sampler.py``; ``rollout.KVCache`` is
-the cache it is handed. This package imports torch only (never ``distill``).
+the cache it is handed; ``rollout.GraphPool`` keeps CUDA graphs of the decode step across calls
+(``cuda_graph=True``). This package imports torch only (never ``distill``).
 """
 from rollout.kv_cache import KVCache
-from rollout.sampler import Rollout, generate
+from rollout.sampler import GraphPool, Rollout, cache_bucket, generate, resolve_cuda_graph
 from rollout.sampling import sampling_logprobs, select_tokens
 
-__all__ = ["KVCache", "Rollout", "generate", "sampling_logprobs", "select_tokens"]
+__all__ = ["GraphPool", "KVCache", "Rollout", "cache_bucket", "generate", "resolve_cuda_graph", "sampling_logprobs",
+           "select_tokens"]

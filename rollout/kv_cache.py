@@ -14,6 +14,9 @@ Two modes:
   * static (CUDA-graph decode, one token per step): ``make_static()`` freezes shapes; the write slot
     is a device tensor, ``update`` writes with ``index_copy_`` and returns the full buffers with a
     mask over all S slots (unfilled slots are invalid), so one captured graph serves every step.
+    ``reset()`` empties the cache for another rollout while keeping every buffer (and so every
+    address a captured graph reads): ``rollout.GraphPool`` reuses one cache and its graph across
+    ``generate`` calls this way.
 
 Mask rule: query i (at slot start+i) may attend key slot j iff j <= start+i and key_valid[b, j];
 additionally a query always sees its own slot, so a pure-padding query gets finite output, not NaN.
@@ -102,11 +105,26 @@ class KVCache:
         self.v[layer_idx, :, :, start:end] = v
         return self.k[layer_idx, :, :, :end], self.v[layer_idx, :, :, :end], self._mask
 
+    def reset(self) -> None:
+        """Empty the cache (no valid key, length 0, dynamic mode, K/V zeroed, scratch cleared) in
+        place: the buffers, the static write slot included, keep their storage, so a CUDA graph
+        captured over this cache stays valid (``rollout.GraphPool``). The state equals a fresh
+        cache's."""
+        self.k.zero_()
+        self.v.zero_()
+        self.key_valid.zero_()
+        self.length, self._start, self.static, self._mask = 0, 0, False, None
+        self.scratch.clear()
+
     # ---- static mode (one decode token per step, fixed shapes) ---------------------------------
     def make_static(self) -> None:
-        """Switch to static decoding from the current length on (after a dynamic prefill)."""
+        """Switch to static decoding from the current length on (after a dynamic prefill). The
+        write slot tensor is created once and later set in place (a captured graph reads it)."""
         self.static = True
-        self._slot = torch.tensor([self.length], dtype=torch.long, device=self.k.device)  # (1,)
+        if self._slot is None:
+            self._slot = torch.tensor([self.length], dtype=torch.long, device=self.k.device)  # (1,)
+        else:
+            self._slot.fill_(self.length)
         self._mask = self.key_valid[:, None, None, :]  # (B, 1, 1, S): a view, updated in place
 
     def static_begin(self) -> None:

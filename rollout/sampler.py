@@ -2,7 +2,7 @@
 
 Shape letters (the project's legend, docs/interfaces.md "Shape letters"): B batch rows, P longest
 prompt, M max_new_tokens, G <= M the longest completion generated, T = P + G total columns, V
-vocabulary, S = P + M cache slots.
+vocabulary, S = P + M cache slots (S_g = cache_bucket(S) >= S under CUDA graphs).
 
 Algorithm (docs/method.md, "Sampling"):
   1. Left-pad the prompts to P; positions are cumsum(prompt_mask) - 1 per row, so a row's first
@@ -17,26 +17,53 @@ Algorithm (docs/method.md, "Sampling"):
 
 The forward contract a model must satisfy ("any model" works if it has these):
   * ``model.kv_layout() -> (num_layers, num_kv_heads, head_dim)``; dtype and device are those of
-    ``next(model.parameters())``; the cache is allocated once for S = P + M slots.
+    ``next(model.parameters())``; the cache is allocated once for S = P + M slots (S_g under CUDA graphs).
   * ``model.forward_cached(input_ids (B, t) long, position_ids (B, t) long, cache: KVCache,
     last_only: bool) -> logits (B, t, V)`` (or (B, 1, V) when ``last_only``), any float dtype.
     Each attention layer i calls ``keys, values, mask = cache.update(i, k, v)`` once per call with
     its post-RoPE k, v (B, Hkv, t, D) and attends q (B, Hq, t, D) over keys/values (B, Hkv, S', D)
     with the bool mask (B, 1, t, S') (True = attend; pad keys and future slots are False). The
     model keeps no state between calls; per-rollout derived data may go in ``cache.scratch``
-    (a dict living as long as the cache, i.e. one ``generate`` call). For ``cuda_graph=True`` the forward must
-    also be capturable: no host synchronisation, and read the cache only through ``cache.update``.
+    (a dict cleared with the cache, i.e. valid for one ``generate`` call). For ``cuda_graph=True`` the
+    forward must also be capturable: no host synchronisation, and read the cache only through
+    ``cache.update``.
     ``distill.model.CausalLM`` implements this (``forward_cached`` goes through ``model(...)``).
 Finished rows keep being computed (static batch) but their tokens are forced to pad and their
 outputs ignored; every decode slot is a valid key, which no real token of that row ever sees
 after its EOS anyway.
 
-CUDA graphs (``cuda_graph=True``, CUDA only): after the eager prefill the cache switches to its
-static mode and one decode forward is captured in a torch.cuda.CUDAGraph, then replayed per token
-with the token and position written into static input buffers; sampling stays eager. This removes
-per-kernel launch overhead (what dominates small-batch GPU decoding). Each step then attends over
-all S slots (masked), so it trades a little bandwidth for launch overhead. Results equal the eager
-path up to floating-point reduction order.
+CUDA graphs (``cuda_graph=True``, CUDA only; ``None`` = on when the device is CUDA): the decode
+step runs as a captured torch.cuda.CUDAGraph, replayed per token with the token and position
+written into static input buffers; the prefill and the sampling stay eager (so per-row seeds and
+every sampling option work unchanged). This removes per-kernel launch overhead (what dominates
+small-batch GPU decoding). Each step then attends over all S_g slots of its cache (masked), so it
+trades a little bandwidth for launch overhead. Results equal the eager path up to floating-point
+reduction order.
+  * Graphs persist across calls in a ``GraphPool`` (``graph_pool=``, default the model's own pool,
+    ``GraphPool.for_model(model)``, held weakly by the model): one entry per (B, cache bucket)
+    owns a static ``KVCache`` of ``cache_bucket(P + M)`` slots and the graph captured over it; a
+    later call with the same key resets the cache in place (``KVCache.reset``) and replays the same
+    graph, so a run captures a handful of graphs, not one per call.
+  * ``cache_bucket(n)`` rounds the P + M slots a call needs up to a multiple of
+    g = max(256, 2**(ceil(log2 n) - 4)): multiples of 256 up to 4096 slots, then 8 per doubling.
+    A static step reads all S_g slots every token, so padding costs bandwidth on every step:
+    powers of two would waste up to half of it (and of the cache memory); a fixed 256 would give
+    one bucket per 256 slots at long contexts. This rule keeps the padding under 256 slots or
+    1/8 of the need, and the number of buckets small (the range of P + M over a run divided by g:
+    a run with M fixed and prompts within a few hundred tokens touches 2-4 buckets). Multiples of
+    256 also keep the attention mask's last dimension aligned for the fused SDPA kernels.
+  * Graphs read the storage of the model's parameters and buffers: update weights IN PLACE
+    (``p.copy_(new)``, optimizer steps), which keeps the addresses, and the graphs stay valid
+    (the trainer copies the student's new weights into the same inference-copy parameters).
+    A pool compares (address, dtype, shape, stride) of every parameter and buffer at each call
+    and drops all its graphs when any changed (``model.to(...)``, ``load_state_dict(assign=True)``,
+    a new ``nn.Parameter``), so replaced weights are recaptured, never read stale. The model must be
+    a plain module (no FSDP hooks in the forward); a pool serves one ``generate`` call at a time.
+  * Memory: each entry holds its cache (``KVCache.nbytes()``: 2 L B Hkv S_g D elements) plus the
+    graph's small private pool of activations; ``GraphPool(max_entries=4)`` evicts the least
+    recently used entry beyond that. Capture uses ``capture_error_mode="thread_local"`` and never
+    empties the CUDA cache (``torch.cuda.graph``'s context manager does on entry; ``_GraphStep``
+    captures without it).
 
 Deliberate choices:
   1. ``Rollout.logprobs`` holds log q(token) of the distribution sampled from (after temperature,
@@ -58,6 +85,8 @@ from __future__ import annotations
 
 import dataclasses
 import operator
+import weakref
+from collections import OrderedDict
 from collections.abc import Sequence
 
 import torch
@@ -65,7 +94,7 @@ import torch
 from rollout.kv_cache import KVCache
 from rollout.sampling import check_sampling_args, select_tokens
 
-__all__ = ["Rollout", "generate"]
+__all__ = ["Rollout", "generate", "GraphPool", "cache_bucket", "resolve_cuda_graph"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -146,20 +175,42 @@ def _generators(seed, generator, batch: int, device: torch.device):
     return gens
 
 
+CACHE_BUCKET_MIN = 256  # slots: the finest bucket step (module docstring, "CUDA graphs")
+
+
+def cache_bucket(needed: int) -> int:
+    """Cache slots a CUDA-graph rollout allocates for ``needed`` = P + M slots: ``needed`` rounded
+    up to a multiple of max(256, 2**(ceil(log2 needed) - 4)) (the rule and its reasons: module
+    docstring, "CUDA graphs")."""
+    if isinstance(needed, bool) or not isinstance(needed, int) or needed < 1:
+        raise ValueError(f"cache_bucket: needed must be an int >= 1, got {needed!r}")
+    step = max(CACHE_BUCKET_MIN, 1 << max(0, (needed - 1).bit_length() - 4))
+    return -(-needed // step) * step
+
+
+def resolve_cuda_graph(cuda_graph: bool | None, device: torch.device | str) -> bool:
+    """The ``cuda_graph`` setting for ``device``: None means on exactly when it is a CUDA device."""
+    if cuda_graph is None:
+        return torch.device(device).type == "cuda"
+    return bool(cuda_graph)
+
+
 @torch.inference_mode()
 def generate(model, prompts: Sequence[Sequence[int]], *, max_new_tokens: int, temperature: float = 1.0,
              top_p: float = 1.0, top_k: int = 0, eos_token_ids: Sequence[int] = (), pad_token_id: int = 0,
              seed: int | Sequence[int] | None = None,
              generator: torch.Generator | Sequence[torch.Generator] | None = None,
-             device: torch.device | str | None = None, cuda_graph: bool = False,
-             stop_check_interval: int = 8) -> Rollout:
+             device: torch.device | str | None = None, cuda_graph: bool | None = False,
+             stop_check_interval: int = 8, graph_pool: GraphPool | None = None) -> Rollout:
     """Sample completions for ``prompts`` (list of token-id lists, any lengths) from ``model``.
 
     temperature 0 = greedy. ``seed``: an int seeds one private torch.Generator for the batch
     (reproducible rollouts); a sequence of ints, one per prompt, gives row b its own generator
     seeded with ``seed[b]``, so row b samples exactly what it would sample alone with that seed
     (deliberate choice 3). ``generator`` passes one generator, or one per prompt, explicitly
-    (``seed`` wins if both). ``device`` defaults to the model's.
+    (``seed`` wins if both). ``device`` defaults to the model's. ``cuda_graph``: replay the decode
+    step as a CUDA graph (True, CUDA only; None: on when ``device`` is CUDA), from ``graph_pool``
+    (default: the model's own ``GraphPool.for_model(model)``); see the module docstring.
     Returns a ``Rollout`` (shapes in its docstring)."""
     if not isinstance(max_new_tokens, int) or max_new_tokens < 1:
         raise ValueError(f"max_new_tokens must be an int >= 1, got {max_new_tokens!r}")
@@ -168,15 +219,22 @@ def generate(model, prompts: Sequence[Sequence[int]], *, max_new_tokens: int, te
         raise ValueError(f"stop_check_interval must be >= 1, got {stop_check_interval}")
     param = next(model.parameters())
     device = torch.device(device) if device is not None else param.device
-    if cuda_graph and device.type != "cuda":
+    use_graph = resolve_cuda_graph(cuda_graph, device)
+    if use_graph and device.type not in _GraphStep.device_types:
         raise ValueError(f"cuda_graph=True needs a CUDA device, got {device}")
     prompt_ids, prompt_valid = _left_pad(prompts, pad_token_id)  # (B, P)
     B, P = prompt_ids.shape
     generator = _generators(seed, generator, B, device)
     M = max_new_tokens
     prompt_ids, prompt_valid = prompt_ids.to(device), prompt_valid.to(device)
-    num_layers, num_kv, head_dim = model.kv_layout()
-    cache = KVCache(num_layers, B, P + M, num_kv, head_dim, dtype=param.dtype, device=device)
+    entry = None
+    if use_graph and M > 1:  # a pooled static cache (cache_bucket(P + M) slots) and its graph
+        pool = graph_pool if graph_pool is not None else GraphPool.for_model(model)
+        entry = pool.acquire(model, B, P + M, dtype=param.dtype, device=device)
+        cache = entry.cache
+    else:
+        num_layers, num_kv, head_dim = model.kv_layout()
+        cache = KVCache(num_layers, B, P + M, num_kv, head_dim, dtype=param.dtype, device=device)
     eos = torch.tensor(sorted(set(int(e) for e in eos_token_ids)), dtype=torch.long, device=device)
 
     # ---- prefill --------------------------------------------------------------------------
@@ -185,7 +243,10 @@ def generate(model, prompts: Sequence[Sequence[int]], *, max_new_tokens: int, te
     logits = model.forward_cached(prompt_ids, positions, cache, last_only=True)[:, -1]  # (B, V)
     next_pos = positions[:, -1:] + 1  # (B, 1)
 
-    step = _GraphStep(model, cache, B, device) if cuda_graph and M > 1 else None
+    step = None
+    if entry is not None:
+        cache.make_static()  # the graph's write slot = P, in place
+        step = entry.step
     out = torch.full((B, M), pad_token_id, dtype=torch.long, device=device)  # (B, M)
     out_lp = torch.zeros(B, M, dtype=torch.float32, device=device)  # (B, M)
     out_mask = torch.zeros(B, M, dtype=torch.bool, device=device)  # (B, M)
@@ -226,10 +287,16 @@ def generate(model, prompts: Sequence[Sequence[int]], *, max_new_tokens: int, te
 
 
 class _GraphStep:
-    """One decode forward captured as a CUDA graph over static buffers (see module docstring)."""
+    """One decode forward captured as a CUDA graph over a static cache (module docstring).
+
+    Captured once, at construction, over a cache in its reset state; ``KVCache.make_static`` sets
+    the write slot before each rollout's replays. Holds no reference to the model (a pool lives in
+    a weak-keyed dictionary of models): the graph reads the parameters' storage directly."""
+
+    device_types = ("cuda",)  # where it can capture (tests substitute an eager fake)
 
     def __init__(self, model, cache: KVCache, batch_size: int, device: torch.device) -> None:
-        self.model, self.cache = model, cache
+        self.cache = cache
         self.tok = torch.zeros(batch_size, 1, dtype=torch.long, device=device)
         self.pos = torch.zeros(batch_size, 1, dtype=torch.long, device=device)
         cache.make_static()
@@ -238,17 +305,25 @@ class _GraphStep:
         stream.wait_stream(torch.cuda.current_stream(device))
         with torch.cuda.stream(stream):
             for _ in range(2):  # warm-up (allocations, lazy init) outside the graph
-                self._body()
+                self._body(model)
         torch.cuda.current_stream(device).wait_stream(stream)
         cache.key_valid.copy_(saved_valid)
         cache._slot.copy_(saved_slot)
+        # What ``torch.cuda.graph(g, capture_error_mode="thread_local")`` does, minus the
+        # ``torch.cuda.empty_cache()`` its __enter__ runs: emptying the allocator at every capture
+        # would hand the trainer's cached blocks back to the driver (and cudaMalloc them again).
+        torch.cuda.synchronize(device)
         self.graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(self.graph):
-            self.logits = self._body()  # (B, V) static output buffer
+        with torch.cuda.stream(stream):
+            self.graph.capture_begin(capture_error_mode="thread_local")  # a private memory pool
+            try:
+                self.logits = self._body(model)  # (B, V) static output buffer
+            finally:
+                self.graph.capture_end()
 
-    def _body(self) -> torch.Tensor:
+    def _body(self, model) -> torch.Tensor:
         self.cache.static_begin()
-        logits = self.model.forward_cached(self.tok, self.pos, self.cache)[:, -1].float()  # (B, V)
+        logits = model.forward_cached(self.tok, self.pos, self.cache)[:, -1].float()  # (B, V)
         self.cache.static_end()
         return logits
 
@@ -257,3 +332,87 @@ class _GraphStep:
         self.pos.copy_(pos)
         self.graph.replay()
         return self.logits
+
+
+@dataclasses.dataclass
+class _PoolEntry:
+    """A static cache and the decode step captured over it (``step(tok (B,), pos (B, 1)) -> (B, V)``)."""
+
+    cache: KVCache
+    step: object
+
+
+_MODEL_POOLS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # model -> its GraphPool
+
+
+def _weights_signature(model, device) -> tuple:
+    """What a captured graph depends on: the device and every parameter's and buffer's (address,
+    dtype, shape, stride). In-place updates keep it; replacing a tensor changes it."""
+    tensors = list(model.parameters())
+    buffers = getattr(model, "buffers", None)
+    if buffers is not None:
+        tensors += list(buffers())
+    return (str(device),) + tuple((t.data_ptr(), t.dtype, tuple(t.shape), t.stride()) for t in tensors)
+
+
+class GraphPool:
+    """CUDA graphs of the decode step that persist across ``generate`` calls (module docstring,
+    "CUDA graphs"): entries keyed by (batch size, ``cache_bucket(P + M)``), least recently used
+    evicted beyond ``max_entries``, all dropped when the model's weights are replaced (not when
+    they are updated in place). ``captures`` counts the graphs captured so far. One model per
+    pool; ``GraphPool.for_model(model)`` is the model's default pool."""
+
+    captures: int = 0  # graphs this pool has captured (set per instance)
+
+    def __init__(self, max_entries: int = 4) -> None:
+        if isinstance(max_entries, bool) or not isinstance(max_entries, int) or max_entries < 1:
+            raise ValueError(f"GraphPool max_entries must be an int >= 1, got {max_entries!r}")
+        self.max_entries = max_entries
+        self.entries: OrderedDict[tuple[int, int], _PoolEntry] = OrderedDict()
+        self.captures = 0
+        self._signature: tuple | None = None
+
+    @staticmethod
+    def for_model(model) -> "GraphPool":
+        """The pool ``generate`` uses for ``model`` by default (created on first use, dropped with the model)."""
+        pool = _MODEL_POOLS.get(model)
+        if pool is None:
+            pool = _MODEL_POOLS[model] = GraphPool()
+        return pool
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def clear(self) -> None:
+        """Drop every entry (its cache and graph)."""
+        self.entries.clear()
+
+    def nbytes(self) -> int:
+        """Bytes of K/V held by the pooled caches."""
+        return sum(e.cache.nbytes() for e in self.entries.values())
+
+    @torch.inference_mode()  # the buffers are inference tensors, as in ``generate``
+    def acquire(self, model, batch_size: int, needed: int, *, dtype: torch.dtype,
+                device: torch.device | str) -> _PoolEntry:
+        """The entry for (``batch_size``, ``cache_bucket(needed)``), its cache reset (empty, dynamic
+        mode): reused when present and the weights are the same tensors, else captured anew."""
+        device = torch.device(device)
+        signature = _weights_signature(model, device)
+        if signature != self._signature:  # weights replaced (or first use): every graph is stale
+            self.clear()
+            self._signature = signature
+        key = (int(batch_size), cache_bucket(needed))
+        entry = self.entries.get(key)
+        if entry is not None:
+            self.entries.move_to_end(key)
+            entry.cache.reset()
+            return entry
+        while len(self.entries) >= self.max_entries:  # free the oldest before allocating
+            self.entries.popitem(last=False)
+        num_layers, num_kv, head_dim = model.kv_layout()
+        cache = KVCache(num_layers, key[0], key[1], num_kv, head_dim, dtype=dtype, device=device)
+        step = _GraphStep(model, cache, key[0], device)
+        cache.reset()
+        self.captures += 1
+        entry = self.entries[key] = _PoolEntry(cache, step)
+        return entry

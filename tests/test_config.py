@@ -118,3 +118,19 @@ def test_every_field_has_a_docstring_and_choices_come_from_the_type():
     with pytest.raises(ValueError, match=r"model.precision must be one of"):
         dataclasses.replace(root.model, precision="fp16")
     assert apply_overrides(root, ["--gkd.mixing=fraction"]).gkd.mixing == "fraction"
+
+
+def test_sampling_cuda_graph_is_auto_by_default_and_typed():
+    from distill.config import SamplingConfig, field_docs
+
+    assert SamplingConfig().cuda_graph is None and "cuda_graph" in field_docs(SamplingConfig)
+    cfg = tiny("gkd")
+    assert cfg.sampling.cuda_graph is None
+    assert apply_overrides(cfg, ["--sampling.cuda_graph=true"]).sampling.cuda_graph is True
+    assert apply_overrides(cfg, ["--sampling.cuda_graph=false"]).sampling.cuda_graph is False
+    assert apply_overrides(cfg, ["--sampling.cuda_graph=none"]).sampling.cuda_graph is None
+    with pytest.raises(ValueError, match="sampling.cuda_graph"):
+        apply_overrides(cfg, ["--sampling.cuda_graph=maybe"])
+    on = apply_overrides(cfg, ["--sampling.cuda_graph=true"])
+    assert from_dict(json.loads(json.dumps(to_dict(on)))) == on
+    assert config_diff(cfg, on) == []  # an execution switch: a run may resume with or without graphs

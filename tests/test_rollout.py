@@ -401,3 +401,200 @@ def test_per_row_seeds_cuda_graph_match_alone():
         batch = generate(model, prompts, seed=seeds, cuda_graph=graph, **kw)
         for b, p in enumerate(prompts):
             assert batch.completions[b] == generate(model, [p], seed=seeds[b], cuda_graph=graph, **kw).completions[0]
+
+
+# ---- CUDA graphs that persist across calls (rollout.GraphPool, rollout.cache_bucket) -------------
+def test_cache_bucket_rule():
+    from rollout import cache_bucket
+
+    buckets = [cache_bucket(n) for n in range(1, 16385)]
+    for n, b in enumerate(buckets, 1):
+        assert b >= n and b % 256 == 0
+        assert b - n < max(256, n / 8)  # padding: under 256 slots or an eighth of the need
+    assert buckets == sorted(buckets)
+    assert [cache_bucket(n) for n in (1, 256, 257, 4096, 4097, 8192, 8193)] == [256, 256, 512, 4096, 4608, 8192,
+                                                                                 9216]
+    assert len(set(buckets)) == 16 + 8 + 8  # multiples of 256 to 4096, then 8 per doubling
+    # a run: max_new_tokens fixed, prompts from 700 to 1500 tokens -> a handful of graphs
+    assert sorted({cache_bucket(p + 512) for p in range(700, 1501)}) == [1280, 1536, 1792, 2048]
+    assert sorted({cache_bucket(p + 160) for p in range(40, 400)}) == [256, 512, 768]
+    for bad in (0, -3, 1.5, True):
+        with pytest.raises(ValueError, match="cache_bucket"):
+            cache_bucket(bad)
+
+
+class EagerStep:
+    """Stands in for the capturing class (``rollout.sampler._GraphStep``) on the CPU: the same
+    construction signature and static-cache decode step, run eagerly instead of replayed. Like the
+    real one it holds no strong reference to the model."""
+
+    device_types = ("cpu", "cuda")
+    made: list = []
+
+    def __init__(self, model, cache, batch_size, device):
+        self.model, self.cache, self.calls = __import__("weakref").ref(model), cache, 0
+        assert cache.length == 0 and not cache.key_valid.any()  # captured over a reset cache
+        cache.make_static()
+        EagerStep.made.append(self)
+
+    def __call__(self, tok, pos):
+        self.calls += 1
+        self.cache.static_begin()
+        logits = self.model().forward_cached(tok[:, None], pos, self.cache)[:, -1].float()  # (B, V)
+        self.cache.static_end()
+        return logits
+
+
+@pytest.fixture
+def eager_graphs(monkeypatch):
+    import rollout.sampler
+
+    EagerStep.made = []
+    monkeypatch.setattr(rollout.sampler, "_GraphStep", EagerStep)
+    return EagerStep.made
+
+
+def _same(a, b, atol=1e-4):
+    assert a.completions == b.completions
+    torch.testing.assert_close(a.logprobs, b.logprobs, atol=atol, rtol=0)
+
+
+def test_graph_pool_keys_reuse_and_reset(eager_graphs):
+    from rollout import GraphPool
+
+    model = tiny_model(seed=11)
+    pool = GraphPool()
+    kw = dict(max_new_tokens=10, temperature=0)
+    p1 = ragged_prompts(n=3, lo=5, hi=30, seed=11)
+    p2 = ragged_prompts(n=3, lo=3, hi=60, seed=12)  # same batch size and bucket, other prompts
+    r1 = generate(model, p1, cuda_graph=True, graph_pool=pool, **kw)
+    _same(r1, generate(model, p1, **kw))  # the static path (all 256 slots, masked) equals eager
+    assert pool.captures == 1 and list(pool.entries) == [(3, 256)]
+    entry = pool.entries[3, 256]
+    r2 = generate(model, p2, cuda_graph=True, graph_pool=pool, **kw)
+    assert pool.captures == 1 and pool.entries[3, 256] is entry and len(eager_graphs) == 1  # reused
+    _same(r2, generate(model, p2, **kw))  # nothing of p1's rollout is visible: the cache was reset
+    assert entry.step.calls == 2 * (kw["max_new_tokens"] - 1)
+    # acquire resets the cache in place: empty, dynamic, zeroed, the same buffers
+    k_ptr = entry.cache.k.data_ptr()
+    assert entry.cache.key_valid.any() and entry.cache.static
+    got = pool.acquire(model, 3, 100, dtype=torch.float32, device="cpu")
+    assert got is entry and got.cache.k.data_ptr() == k_ptr and pool.captures == 1
+    assert got.cache.length == 0 and not got.cache.static and not got.cache.key_valid.any()
+    assert not got.cache.k.any() and not got.cache.v.any() and got.cache.scratch == {}
+    # a new batch size or a new bucket is a new entry
+    generate(model, p1[:2], cuda_graph=True, graph_pool=pool, **kw)
+    long = [list(range(1, 300))] + p1[1:]
+    _same(generate(model, long, cuda_graph=True, graph_pool=pool, **kw), generate(model, long, **kw))
+    assert pool.captures == 3 and set(pool.entries) == {(3, 256), (2, 256), (3, 512)}
+    assert pool.nbytes() == sum(e.cache.nbytes() for e in pool.entries.values())
+    # max_new_tokens=1 decodes nothing after the prefill: no graph
+    generate(model, p1, max_new_tokens=1, cuda_graph=True, graph_pool=pool)
+    assert pool.captures == 3
+
+
+def test_graph_pool_lru_and_weight_replacement(eager_graphs):
+    from rollout import GraphPool
+
+    model = tiny_model(seed=13)
+    pool = GraphPool(max_entries=2)
+    for b in (1, 2, 3):  # three keys, room for two: the least recently used goes
+        pool.acquire(model, b, 20, dtype=torch.float32, device="cpu")
+    assert list(pool.entries) == [(2, 256), (3, 256)]
+    pool.acquire(model, 2, 20, dtype=torch.float32, device="cpu")
+    pool.acquire(model, 1, 20, dtype=torch.float32, device="cpu")
+    assert list(pool.entries) == [(2, 256), (1, 256)] and pool.captures == 4
+    # in-place updates (optimizer steps, copy_ into an inference copy) keep the graphs
+    prompts = ragged_prompts(n=2, lo=4, hi=20, seed=13)
+    kw = dict(max_new_tokens=8, temperature=0)
+    before = generate(model, prompts, cuda_graph=True, graph_pool=pool, **kw)
+    entry = pool.entries[2, 256]
+    with torch.no_grad():
+        model.layers[0].mlp.down_proj.weight.mul_(-2.0)
+    after = generate(model, prompts, cuda_graph=True, graph_pool=pool, **kw)
+    assert pool.entries[2, 256] is entry and after.completions != before.completions
+    _same(after, generate(model, prompts, **kw))
+    # a replaced tensor drops every graph (they would read the old storage)
+    model.norm.weight = torch.nn.Parameter(model.norm.weight.detach() * 1.5)
+    replaced = generate(model, prompts, cuda_graph=True, graph_pool=pool, **kw)
+    assert pool.captures == 5 and list(pool.entries) == [(2, 256)] and pool.entries[2, 256] is not entry
+    _same(replaced, generate(model, prompts, **kw))
+    with pytest.raises(ValueError, match="max_entries"):
+        GraphPool(max_entries=0)
+
+
+def test_graph_pool_default_per_model_and_per_row_seeds(eager_graphs):
+    import gc
+
+    from rollout import GraphPool
+    from rollout.sampler import _MODEL_POOLS
+
+    model = tiny_model(seed=14)
+    prompts = ragged_prompts(n=4, lo=3, hi=40, seed=14)
+    seeds = [5, 9, 5, 2**33]
+    kw = dict(max_new_tokens=16, temperature=0.9, top_k=30, top_p=0.9, eos_token_ids=ROW_EOS)
+    graph = generate(model, prompts, seed=seeds, cuda_graph=True, **kw)  # sampling stays outside the step
+    _same(graph, generate(model, prompts, seed=seeds, **kw))
+    pool = GraphPool.for_model(model)
+    assert pool is GraphPool.for_model(model) and pool.captures == 1
+    generate(model, prompts, seed=[1, 2, 3, 4], cuda_graph=True, **kw)
+    assert pool.captures == 1
+    n = len(_MODEL_POOLS)
+    del model, graph
+    gc.collect()
+    assert len(_MODEL_POOLS) == n - 1  # the pool goes with its model (nothing in it holds the model)
+    # None resolves per device: off on the CPU (the eager path, no pool)
+    model = tiny_model(seed=14)
+    generate(model, prompts, cuda_graph=None, **kw)
+    assert model not in _MODEL_POOLS and len(eager_graphs) == 1
+
+
+def test_resolve_cuda_graph():
+    from rollout import resolve_cuda_graph
+
+    assert resolve_cuda_graph(None, "cpu") is False and resolve_cuda_graph(None, torch.device("cuda", 0)) is True
+    assert resolve_cuda_graph(False, "cuda") is False and resolve_cuda_graph(True, "cuda:1") is True
+
+
+def test_capture_path_never_empties_the_cuda_cache():
+    """torch.cuda.graph's context manager calls torch.cuda.empty_cache() on entry; the sampler
+    captures with capture_begin / capture_end instead and never empties the allocator itself."""
+    import rollout.sampler
+
+    tree = ast.parse(pathlib.Path(rollout.sampler.__file__).read_text())
+    attrs = [n for n in ast.walk(tree) if isinstance(n, ast.Attribute)]
+    names = {n.attr for n in attrs}
+    assert "empty_cache" not in names and {"capture_begin", "capture_end"} <= names
+    assert not [n for n in attrs if n.attr == "graph" and isinstance(n.value, ast.Attribute) and n.value.attr == "cuda"]
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_cuda_graph_pool_greedy_and_seeded_equal_eager_with_one_capture(dtype, monkeypatch):
+    from rollout import GraphPool
+
+    def no_empty_cache():
+        raise AssertionError("torch.cuda.empty_cache() called during a rollout")
+
+    monkeypatch.setattr(torch.cuda, "empty_cache", no_empty_cache)
+    model = tiny_model(seed=15).to(device="cuda", dtype=dtype)
+    prompts = ragged_prompts(n=5, lo=3, hi=70, seed=15)
+    atol = 1e-4 if dtype == torch.float32 else 5e-2
+    pool = GraphPool()
+    eager = generate(model, prompts, max_new_tokens=40, temperature=0)
+    graph = generate(model, prompts, max_new_tokens=40, temperature=0, cuda_graph=True, graph_pool=pool)
+    assert graph.completions == eager.completions
+    torch.testing.assert_close(graph.logprobs, eager.logprobs, atol=atol, rtol=0)
+    seeds = [3, 1, 4, 1, 5]
+    kw = dict(max_new_tokens=40, temperature=0.9, top_k=40, top_p=0.9, eos_token_ids=ROW_EOS, seed=seeds)
+    eager_s = generate(model, prompts, **kw)
+    graph_s = generate(model, prompts, cuda_graph=True, graph_pool=pool, **kw)  # the same (B, bucket)
+    assert graph_s.completions == eager_s.completions
+    torch.testing.assert_close(graph_s.logprobs, eager_s.logprobs, atol=atol, rtol=0)
+    assert pool.captures == 1 and len(pool) == 1
+    # the default pool: two consecutive calls, one capture
+    a = generate(model, prompts, max_new_tokens=40, temperature=0, cuda_graph=True)
+    b = generate(model, prompts[::-1], max_new_tokens=40, temperature=0, cuda_graph=None)  # None: on for CUDA
+    assert GraphPool.for_model(model).captures == 1
+    assert a.completions == eager.completions
+    assert b.completions == generate(model, prompts[::-1], max_new_tokens=40, temperature=0).completions

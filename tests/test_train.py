@@ -270,6 +270,159 @@ def test_completion_only_loss_false_is_an_sft_option(tmp_path, fixture_data_dir,
         train(cfg)
 
 
+
+def test_rollouts_pass_the_resolved_cuda_graph_setting(monkeypatch, fixture_data_dir, sft_teacher_dir, tmp_path):
+    """sampling.cuda_graph (None: on for CUDA) reaches every rollout.generate call of the trainer,
+    resolved for the run's device: off on the CPU, so CPU runs are unchanged."""
+    import rollout
+    from distill.config import SamplingConfig
+    from distill.trainer import train
+
+    assert SamplingConfig().cuda_graph is None
+    real, calls = rollout.generate, []
+
+    def recording(model, prompts, **kw):
+        calls.append(kw["cuda_graph"])
+        return real(model, prompts, **{**kw, "cuda_graph": False})
+
+    monkeypatch.setattr(rollout, "generate", recording)
+    cfg = tiny_cfg("gkd", fixture_data_dir, str(tmp_path / "a"), teacher=sft_teacher_dir, steps=1)
+    cfg = dataclasses.replace(cfg, gkd=dataclasses.replace(cfg.gkd, seq_kd=True, mixing="fraction"))
+    train(cfg)
+    assert len(calls) == 2 and all(c is False for c in calls)  # the student's and the teacher's (seq_kd)
+    calls.clear()
+    monkeypatch.setattr(rollout, "resolve_cuda_graph", lambda flag, device: ("resolved", flag, device.type))
+    train(dataclasses.replace(cfg, out=str(tmp_path / "b"), sampling=dataclasses.replace(cfg.sampling,
+                                                                                        cuda_graph=False)))
+    assert calls == [("resolved", False, "cpu")] * 2
+    bad = dataclasses.replace(cfg, out=str(tmp_path / "c"), sampling=dataclasses.replace(cfg.sampling, cuda_graph=True))
+    with pytest.raises(ValueError, match="sampling.cuda_graph=true needs a CUDA device"):
+        train(bad)
+
+
+def test_inference_copy_only_when_the_method_samples(monkeypatch, fixture_data_dir, sft_teacher_dir, tmp_path):
+    """The student's bf16 / FSDP inference copy is built for gkd and rl, never for sft (mixed
+    precision is faked on the CPU: setup only, no step runs)."""
+    from distill import trainer
+
+    monkeypatch.setattr(trainer, "compute_dtype", lambda cfg, device: torch.bfloat16)
+    for method, sampled in (("sft", False), ("gkd", True), ("rl", True)):
+        cfg = tiny_cfg(method, fixture_data_dir, str(tmp_path / method), teacher=sft_teacher_dir)
+        run = trainer.setup(cfg)
+        assert (run.infer is not None) == sampled, method
+        if sampled:
+            assert next(run.infer.parameters()).dtype == torch.bfloat16 and not run.infer.training
+        assert next(run.student.parameters()).dtype == torch.float32
+
+
+def test_evaluate_passes_cuda_graph(monkeypatch, sft_teacher_dir, synthetic_data_dir, tmp_path):
+    """distill.evaluate: generate_answers resolves cuda_graph (None: on for a CUDA model) for
+    rollout.generate; evaluate_checkpoint and main hand theirs down unchanged."""
+    import rollout
+    from distill import evaluate
+    from distill.model import CausalLM
+    from distill.tokenizer import load_tokenizer
+
+    real, calls = rollout.generate, []
+
+    def recording(model, prompts, **kw):
+        calls.append(kw["cuda_graph"])
+        return real(model, prompts, **{**kw, "cuda_graph": False})
+
+    monkeypatch.setattr(rollout, "generate", recording)
+    model, tok = CausalLM.from_pretrained(sft_teacher_dir).eval(), load_tokenizer(sft_teacher_dir)
+    prompts = ["a short prompt", "another prompt, a little longer", "third"]
+    answers = evaluate.generate_answers(model, tok, prompts, max_new_tokens=3, batch_size=2, progress=False)
+    assert len(answers) == 3 and calls == [False, False]  # None on the CPU: off, for every batch
+    calls.clear()
+    monkeypatch.setattr(rollout, "resolve_cuda_graph", lambda flag, device: ("resolved", flag, device.type))
+    evaluate.generate_answers(model, tok, prompts[:1], max_new_tokens=2, progress=False, cuda_graph=True)
+    assert calls == [("resolved", True, "cpu")]
+
+    seen = []
+
+    def fake_answers(model, tokenizer, prompts, **kw):
+        seen.append(kw["cuda_graph"])
+        return ["no trajectory"] * len(prompts)
+
+    monkeypatch.setattr(evaluate, "generate_answers", fake_answers)
+    flag = object()
+    evaluate.main(checkpoint=sft_teacher_dir, data=synthetic_data_dir, out=str(tmp_path / "e1"), limit=2,
+                  cuda_graph=flag)
+    evaluate.evaluate_checkpoint(sft_teacher_dir, synthetic_data_dir, "val", tmp_path / "e2", limit=2,
+                                 progress=False)
+    assert seen[0] is flag and seen[1] is None
+
+
+class _EagerGraphStep:
+    """The capturing class of rollout.sampler, run eagerly on the CPU (as tests/test_rollout.py's EagerStep)."""
+
+    device_types = ("cpu",)
+
+    def __init__(self, model, cache, batch_size, device):
+        import weakref
+
+        self.model, self.cache = weakref.ref(model), cache
+
+    def __call__(self, tok, pos):
+        self.cache.static_begin()
+        logits = self.model().forward_cached(tok[:, None], pos, self.cache)[:, -1].float()  # (B, V)
+        self.cache.static_end()
+        return logits
+
+
+def _graph_keys(run, steps):
+    """The (batch size, cache bucket) of each step's student rollout on this rank."""
+    import rollout
+
+    keys = set()
+    for step in range(steps):
+        rows = [r for mb in run.batcher.rank_micro_batches(step) for r in mb if r.on_policy]
+        longest = max(len(run.examples[r.example].prompt_ids) for r in rows)
+        keys.add((len(rows), rollout.cache_bucket(longest + run.cfg.sampling.max_new_tokens)))
+    return keys
+
+
+def test_rollout_graphs_persist_across_steps_with_in_place_weight_copies(monkeypatch, fixture_data_dir,
+                                                                        sft_teacher_dir, tmp_path):
+    """The trainer's pooled rollouts on the CPU (mixed precision and the capture faked): each step
+    copies the new weights INTO the inference copy, so its pool keeps every graph; each (batch,
+    bucket) is captured once over 3 steps."""
+    import rollout
+    import rollout.sampler
+    from distill import trainer
+
+    monkeypatch.setattr(rollout.sampler, "_GraphStep", _EagerGraphStep)
+    monkeypatch.setattr(rollout, "resolve_cuda_graph", lambda flag, device: True)
+    monkeypatch.setattr(trainer, "compute_dtype", lambda cfg, device: torch.bfloat16)
+    run = trainer.setup(tiny_cfg("rl", fixture_data_dir, str(tmp_path / "g"), teacher=sft_teacher_dir, steps=3))
+    ptrs = [p.data_ptr() for p in run.infer.parameters()]
+    keys = _graph_keys(run, 3)
+    records = [trainer.train_step(run, step) for step in range(3)]
+    pool = rollout.GraphPool.for_model(run.infer)
+    assert pool.captures == len(keys) < 3 and set(pool.entries) == keys, (pool.captures, keys)
+    assert [p.data_ptr() for p in run.infer.parameters()] == ptrs
+    assert all(math.isfinite(r["loss"]) for r in records)
+
+@pytest.mark.gpu
+def test_gpu_rollouts_keep_their_graphs_across_steps(fixture_data_dir, sft_teacher_dir, tmp_path):
+    """On CUDA (sampling.cuda_graph unset: on) the bf16 inference copy's graphs survive the weight
+    copies of later steps: each (batch, bucket) is captured once, the copy's storage never moves."""
+    import rollout
+    from distill import trainer
+
+    cfg = tiny_cfg("rl", fixture_data_dir, str(tmp_path / "g"), teacher=sft_teacher_dir, steps=3)
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, precision="auto", device="cuda"))
+    run = trainer.setup(cfg)
+    assert run.infer is not None and next(run.infer.parameters()).dtype == torch.bfloat16
+    ptrs = [p.data_ptr() for p in run.infer.parameters()]
+    keys = _graph_keys(run, 3)
+    records = [trainer.train_step(run, step) for step in range(3)]
+    pool = rollout.GraphPool.for_model(run.infer)
+    assert pool.captures == len(keys) and set(pool.entries) == keys, (pool.captures, list(pool.entries), keys)
+    assert [p.data_ptr() for p in run.infer.parameters()] == ptrs
+    assert all(math.isfinite(r["loss"]) for r in records)
+
 def regenerate_golden():
     """The runs of ``test_golden_losses`` outside pytest: the same data (``write_fixture_data``), the same
     4-step SFT teacher run (the sft golden) and the GKD / RL runs from its epoch_1 checkpoint."""
