@@ -125,27 +125,65 @@ def test_stop_after_and_unknown_stage(tmp_path):
 
 def test_dry_run_of_the_paper_presets(capsys):
     import train as train_script
+    from distill.dryrun import PHASES
 
     est = train_script.main(["--method", "gkd", "--config", "paper", "--model", "qwen3-1.7b",
                              "--teacher", "qwen3-8b", "--dry-run"])
     printed = capsys.readouterr().out
     assert 1.70e9 < est["student_params"] < 1.75e9 and 8.1e9 < est["teacher_params"] < 8.3e9
-    assert est["fsdp_units"] == 28 + 1 and est["world_size"] == 8
+    assert est["fsdp_units"] == 28 + 1 and est["world_size"] == 8 and est["precision"] == "bf16"
     assert (est["micro_batch"], est["grad_accum"]) == (1, 1)  # effective batch 8 on 8 GPUs
-    assert {"rollout_inference_copy_bf16", "rollout_kv_cache", "teacher_bf16"} <= set(est["memory_gib"])
+    mem = est["memory_gib"]
+    assert {"student_master_adam", "student_grads_fp32", "student_gathered_units_bf16", "activations", "fused_loss",
+            "loss_gradients", "student_load_fp32", "optimizer_temporaries", "rollout_inference_copy_bf16",
+            "rollout_gather_unsharded_bf16", "rollout_kv_cache", "rollout_prefill_activations", "teacher_bf16",
+            "teacher_hidden_states", "cuda_context"} == set(mem)
+    assert "student_accumulated_grads_fp32" not in mem  # no accumulation on 8 GPUs
+    assert set(est["phases"]) == set(mem) and all(set(ps) <= set(PHASES) for ps in est["phases"].values())
+    # every phase total is the sum of its lines; the plan is the largest phase, the training micro-batch
+    for phase, total in est["phase_gib"].items():
+        assert total == pytest.approx(sum(v for k, v in mem.items() if phase in est["phases"][k]))
+    assert est["peak_phase"] == "train" and est["total_gib"] == max(est["phase_gib"].values())
+    assert est["total_gib"] < sum(mem.values())  # not everything is live at once (e.g. the gather's copies)
+    # the measured per-token constants: 55.4 bytes per token per hidden unit per block in bf16
+    h, L = 2048, 28
+    assert mem["activations"] * 2**30 / (est["tokens_per_micro_batch"] * h * L) == pytest.approx(55.7, abs=0.2)
+    assert est["chunk_rows"] == 512 and est["supervised_rows"] == 512  # 512 new tokens, chunk 1024
+    assert 0.5 <= mem["cuda_context"] <= 1.0
     assert 10 < est["total_gib"] < 141  # fits an H200
-    assert "FSDP2 units" in printed and json.loads(printed.strip().splitlines()[-1])["method"] == "gkd"
-    # one GPU: the whole student state on it, the paper's 4 x 2 teacher layout
+    assert "FSDP2 units" in printed and "phase totals" in printed and "total (peak: train)" in printed
+    for key in mem:
+        assert f"  {key} " in printed
+    assert json.loads(printed.strip().splitlines()[-1])["method"] == "gkd"
+    # one GPU: the whole student state on it, the paper's 4 x 2 teacher layout, no inference copy for sft
     est1 = train_script.main(["--method", "sft", "--config", "paper", "--model", "qwen3-8b", "--dry-run",
                               "--world-size", "1"])
-    assert (est1["micro_batch"], est1["grad_accum"]) == (4, 2)
-    assert 120 < est1["memory_gib"]["student_master_grads_adam"] < 124  # 16 bytes x 8.19e9, unsharded
+    mem1 = est1["memory_gib"]
+    assert (est1["micro_batch"], est1["grad_accum"]) == (4, 2) and est1["precision"] == "autocast"
+    assert 120 < mem1["student_master_adam"] + mem1["student_grads_fp32"] < 124  # 16 bytes x 8.19e9, unsharded
+    assert "train" in est1["phases"]["student_grads_fp32"]  # accumulation: micro-batch 1's .grad meets micro-batch 2
+    assert "student_autocast_weights_bf16" in mem1 and not any(k.startswith(("rollout_", "teacher_")) for k in mem1)
+    # teacher_fsdp + seq_kd: the teacher's gathered inference copy and its all-gather
+    est2 = train_script.main(["--method", "gkd", "--config", "paper", "--model", "qwen3-1.7b", "--teacher", "qwen3-8b",
+                              "--dry-run", "--model.teacher_fsdp=true", "--gkd.seq_kd=true"])
+    mem2 = est2["memory_gib"]
+    assert mem2["teacher_bf16"] == pytest.approx(mem["teacher_bf16"] / 8)
+    assert mem2["teacher_seq_kd_inference_copy_bf16"] == pytest.approx(mem["teacher_bf16"])
+    assert {"teacher_load_unit_bf16", "teacher_root_unit_gathered_bf16", "teacher_gather_unsharded_bf16",
+            "teacher_kv_cache", "teacher_prefill_activations"} <= set(mem2)
+    # accumulation on several GPUs: FSDP2's unsharded fp32 gradients between micro-batches
+    est4 = train_script.main(["--method", "sft", "--config", "paper", "--model", "qwen3-8b", "--dry-run",
+                              "--world-size", "2", "--train.micro_batch_size=1"])
+    assert est4["grad_accum"] == 4
+    assert est4["memory_gib"]["student_accumulated_grads_fp32"] == pytest.approx(4 * est4["student_params"] / 2**30)
 
 
 @pytest.mark.slow
 def test_eval_generate_and_score_cli_on_a_trained_checkpoint(smoke_run, tmp_path, capsys):
     """``eval.py generate`` (through distill.evaluate and rollout) then ``eval.py score`` on its pickle."""
     import pickle
+
+    import torch
 
     import eval as eval_script
 
@@ -161,10 +199,16 @@ def test_eval_generate_and_score_cli_on_a_trained_checkpoint(smoke_run, tmp_path
     assert not any("<think>" in a["prompt"] for a in answers)
     with open(tmp_path / "g" / "pred.pkl", "rb") as f:
         assert set(pickle.load(f)) <= {a["token"] for a in answers}
-    # the batch size does not change greedy answers (the sampler is batch invariant)
+    # Greedy answers do not depend on the batch size: claimed for CPU fp32 only (what this test
+    # checks when it runs on the CPU, as rollout's test_batch_invariance does for the sampler).
+    # eval.py generates in bf16 on CUDA when a GPU is present, and bf16 GEMMs are not
+    # batch-invariant (another batch shape picks other kernels and split reductions: a last-bit
+    # change that can flip a near-tied argmax and everything after it), so there the answers of the
+    # two batch sizes are not compared.
     eval_script.main(["generate", "--checkpoint", str(ckpt), "--data", str(data), "--split", "val",
                       "--out", str(tmp_path / "g1"), "--max-new-tokens", "16", "--batch-size", "1", "--limit", "5"])
-    assert (tmp_path / "g1" / "answers.jsonl").read_text() == (tmp_path / "g" / "answers.jsonl").read_text()
+    if not torch.cuda.is_available():  # eval.py's default device: CPU, fp32
+        assert (tmp_path / "g1" / "answers.jsonl").read_text() == (tmp_path / "g" / "answers.jsonl").read_text()
     capsys.readouterr()
     scored = eval_script.main(["score", "--baseline", "constant_velocity", "--data", str(data),
                                "--out", str(tmp_path / "cv.json")])
