@@ -74,16 +74,22 @@ def fsdp_units(model: torch.nn.Module) -> list:
     return [m for m in model.modules() if isinstance(m, FSDPModule)]
 
 
-def shard_model(model: torch.nn.Module, *, param_dtype: torch.dtype | None = None, reshard_after_forward=True):
-    """FSDP2 per decoder block + root; returns the (same, now sharded) model."""
+def shard_model(model: torch.nn.Module, *, param_dtype: torch.dtype | None = None, reshard_after_forward=True,
+                device: torch.device | str | None = None):
+    """FSDP2 per decoder block + root; returns the (same, now sharded) model. ``device``: the
+    run's device, whose type sets the mesh (FSDP's default mesh takes the accelerator's type, so
+    a gloo/CPU run on a machine with a GPU would otherwise get a CUDA mesh); None: FSDP's default."""
+    import torch.distributed as dist
+    from torch.distributed.device_mesh import init_device_mesh
     from torch.distributed.fsdp import MixedPrecisionPolicy, fully_shard, register_fsdp_forward_method
 
+    mesh = None if device is None else init_device_mesh(torch.device(device).type, (dist.get_world_size(),))
     mp = MixedPrecisionPolicy(param_dtype=param_dtype, reduce_dtype=torch.float32 if param_dtype else None)
     for layer in model.layers:
-        fully_shard(layer, mp_policy=mp, reshard_after_forward=reshard_after_forward)
+        fully_shard(layer, mesh=mesh, mp_policy=mp, reshard_after_forward=reshard_after_forward)
     # The root (embedding, tied head, final norm) keeps FSDP's root default: unsharded after
     # forward, so ``lm_head_weight`` read after ``hidden_states`` is the full weight.
-    fully_shard(model, mp_policy=mp)
+    fully_shard(model, mesh=mesh, mp_policy=mp)
     register_fsdp_forward_method(model, "hidden_states")
     return model
 

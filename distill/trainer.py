@@ -197,7 +197,7 @@ def _shard(model: CausalLM, d: dd.Dist, **options) -> CausalLM:
     mesh's device (the rank's GPU under nccl) as it shards them, so the GPU holds the rank's shards
     plus one unit's full weights at a time, never the whole model (``.to(device)`` before sharding
     would). The RoPE frequencies are then computed on the device, as ``.to(device)`` does."""
-    dd.shard_model(model, **options)
+    dd.shard_model(model, device=d.device, **options)
     model.inv_freq = model._inv_freq(d.device)
     return model
 
