@@ -53,7 +53,7 @@ from .loaders import GroundTruth
 from .metrics import score
 from .parser import parse_trajectory
 from .prompt import SYSTEM_MESSAGE, render_assistant_message, render_user_message
-from .synthetic import Episode
+from .synthetic import Episode, episode_record
 
 HALF = 5  # 0.1 s steps per 0.5 s
 KNOT_DT = 0.5
@@ -107,36 +107,9 @@ def frame_record(ep: Episode, xy: np.ndarray, yaw: np.ndarray, speed: np.ndarray
     his = to_local(xy[i - 4 * HALF : i + 1 : HALF], o, th).astype(np.float32)
     expert = to_local(ep.ego_xy[i + HALF : i + 6 * HALF + 1 : HALF], o, th)
     fut = np.concatenate([np.zeros((1, 2)), expert]).astype(np.float32)
-    if np.any(np.abs(fut[:, 0]) >= 2.0) and fut[-1, 0] == 0:
-        fut[-1, 0] = np.float32(0.01)  # the meta action is undefined there (as in synthetic.py)
-    v = speed[i]
     yaw_rate = _wrap(yaw[i] - yaw[i - 1]) / ep.dt
     acc = (speed[i] - speed[i - 1]) / ep.dt
-    kappa = yaw_rate / v if v > 0.1 else 0.0
-    lcf = np.array([0.0, v, acc, v * yaw_rate, yaw_rate, 4.084, 1.85, v, kappa], np.float32)
-    cmd = np.zeros(3, np.float32)
-    cmd[0 if fut[-1, 0] >= 2.0 else 1 if fut[-1, 0] <= -2.0 else 2] = 1
-    k = np.nonzero(ep.obj_valid[:, i])[0]
-    n = k.size
-    pts = to_local(ep.obj_xy[k, i : i + 6 * HALF + 1 : HALF], o, th)  # (n, 7, 2)
-    mask = ep.obj_valid[k, i + HALF : i + 6 * HALF + 1 : HALF]
-    boxes = np.zeros((n, 7), np.float32)
-    boxes[:, :2] = pts[:, 0]
-    boxes[:, 2] = ep.obj_z[k]
-    boxes[:, 3:6] = ep.obj_wlh[k]
-    boxes[:, 6] = ep.obj_yaw[k] - th
-    record = {
-        "gt_boxes": boxes,
-        "gt_names": ep.names[k],
-        "gt_agent_fut_trajs": (np.diff(pts, axis=1) * mask[..., None]).reshape(n, 12).astype(np.float32),
-        "gt_agent_fut_masks": mask.astype(np.float32),
-        "gt_ego_his_trajs": his,
-        "gt_ego_his_diff": np.diff(his, axis=0),
-        "gt_ego_fut_trajs": fut,
-        "gt_ego_fut_diff": np.diff(fut, axis=0),
-        "gt_ego_fut_cmd": cmd,
-        "gt_ego_lcf_feat": lcf,
-    }
+    record = episode_record(ep, i, his, fut, speed[i], yaw_rate, acc, lambda p: to_local(p, o, th), th)
     return record, expert
 
 

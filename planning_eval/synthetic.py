@@ -449,24 +449,33 @@ def episode_first_frame(ep: Episode) -> dict:
     i0, h = ep.i0, _EP_HALF
     his = ep.ego_xy[i0 - 4 * h : i0 + 1 : h].astype(np.float32)
     fut = ep.ego_xy[i0 : i0 + 6 * h + 1 : h].astype(np.float32)
-    if np.any(np.abs(fut[:, 0]) >= 2.0) and fut[-1, 0] == 0:
-        fut[-1, 0] = np.float32(0.01)
-    v = ep.ego_speed[i0]
     yaw_rate = (ep.ego_yaw[i0] - ep.ego_yaw[i0 - 1]) / ep.dt
     acc = (ep.ego_speed[i0] - ep.ego_speed[i0 - 1]) / ep.dt
+    return episode_record(ep, i0, his, fut, ep.ego_speed[i0], yaw_rate, acc, lambda p: p, 0.0)
+
+
+def episode_record(ep: Episode, i: int, his, fut, v, yaw_rate, acc, to_frame, yaw_offset) -> dict:
+    """The frame record of step ``i`` (cached_nuscenes_info layout, float32) from the ego's history
+    and future (float32, already in the frame: his (5, 2), fut (7, 2), fut[0] the origin), its speed,
+    yaw rate and acceleration, and the objects annotated at ``i``, mapped into the frame by
+    ``to_frame`` (global (..., 2) points -> frame points) with headings less ``yaw_offset``. Shared by
+    ``episode_first_frame`` and ``planning_eval.closed_loop.frame_record``."""
+    h = _EP_HALF
+    if np.any(np.abs(fut[:, 0]) >= 2.0) and fut[-1, 0] == 0:
+        fut[-1, 0] = np.float32(0.01)  # the meta action is undefined there (prompt.py)
     kappa = yaw_rate / v if v > 0.1 else 0.0
     lcf = np.array([0.0, v, acc, v * yaw_rate, yaw_rate, 4.084, 1.85, v, kappa], np.float32)
     cmd = np.zeros(3, np.float32)
     cmd[0 if fut[-1, 0] >= 2.0 else 1 if fut[-1, 0] <= -2.0 else 2] = 1
-    k = np.nonzero(ep.obj_valid[:, i0])[0]
+    k = np.nonzero(ep.obj_valid[:, i])[0]
     n = k.size
-    pts = ep.obj_xy[k, i0 : i0 + 6 * h + 1 : h]  # (n, 7, 2)
-    mask = ep.obj_valid[k, i0 + h : i0 + 6 * h + 1 : h]  # (n, 6)
+    pts = to_frame(ep.obj_xy[k, i : i + 6 * h + 1 : h])  # (n, 7, 2)
+    mask = ep.obj_valid[k, i + h : i + 6 * h + 1 : h]  # (n, 6)
     boxes = np.zeros((n, 7), np.float32)
     boxes[:, :2] = pts[:, 0]
     boxes[:, 2] = ep.obj_z[k]
     boxes[:, 3:6] = ep.obj_wlh[k]
-    boxes[:, 6] = ep.obj_yaw[k]
+    boxes[:, 6] = ep.obj_yaw[k] - yaw_offset
     return {
         "gt_boxes": boxes,
         "gt_names": ep.names[k],

@@ -6,6 +6,7 @@ import json
 import os
 
 import pytest
+from test_planning_format import EXPECTED_SYSTEM
 
 from distill.chat import CHAT_TEMPLATES, QWEN3_TEMPLATE, set_chat_template, template_kind
 from distill.data import load_examples
@@ -34,59 +35,12 @@ Meta Action: MOVE FORWARD WITH A CONSTANT SPEED
 Trajectory:
 [(0.01,0.74), (0.03,1.58), (0.04,2.50), (0.06,3.54), (0.08,4.91), (0.10,6.31)]"""
 
-# What LLaMA-Factory's qwen3_nothink renders for this GPT-Driver example, written out by hand.
-EXPECTED_PROMPT = """<|im_start|>system
-
-**Autonomous Driving Planner**
-Role: You are the brain of an autonomous vehicle. Plan a safe 3-second driving trajectory. Avoid collisions with other objects.
-
-Context
-- Coordinates: X-axis is perpendicular, and Y-axis is parallel to the direction you're facing. You're at point (0,0).
-- Objective: Create a 3-second route using 6 waypoints, one every 0.5 seconds.
-
-Inputs
-1. Perception & Prediction: Info about surrounding objects and their predicted movements.
-2. Historical Trajectory: Your past 2-second route, given by 4 waypoints.
-3. Ego-States: Your current state including velocity, heading angular velocity, can bus data, heading speed, and steering signal.
-4. Mission Goal: Goal location for the next 3 seconds.
-
-Task
-- Thought Process: Note down critical objects and potential effects from your perceptions and predictions.
-- Action Plan: Detail your meta-actions based on your analysis.
-- Trajectory Planning: Develop a safe and feasible 3-second route using 6 new waypoints.
-
-Output
-- Thoughts:
-  - Notable Objects
-    Potential Effects
-- Meta Action
-- Trajectory (MOST IMPORTANT):
-  - [(x1,y1), (x2,y2), ... , (x6,y6)]
-<|im_end|>
-<|im_start|>user
-
-Perception and Prediction:
- - car at (-14.26,8.85), moving to (-14.22,8.84).
- - pedestrian at (8.97,9.75), moving to (9.00,13.83).
-Ego-States:
- - Velocity (vx,vy): (-0.01,0.92)
- - Heading Angular Velocity (v_yaw): (0.00)
- - Acceleration (ax,ay): (-0.00,-0.50)
- - Can Bus: (-0.74,0.14)
- - Heading Speed: (0.95)
- - Steering: (-0.02)
-Historical Trajectory (last 2 seconds): [(-0.07,-6.43), (-0.05,-4.34), (-0.02,-2.32), (-0.01,-0.91)]
-Mission Goal: FORWARD
-<|im_end|>
-<|im_start|>assistant
-"""
-EXPECTED_ANSWER = """Thoughts:
- - Notable Objects from Perception: None
-   Potential Effects from Prediction: None
-Meta Action: MOVE FORWARD WITH A CONSTANT SPEED
-Trajectory:
-[(0.01,0.74), (0.03,1.58), (0.04,2.50), (0.06,3.54), (0.08,4.91), (0.10,6.31)]<|im_end|>
-"""
+# What LLaMA-Factory's qwen3_nothink renders for this GPT-Driver example, written out by hand around
+# the hand-written system message of tests/test_planning_format.py and the messages above.
+EXPECTED_PROMPT = (f"<|im_start|>system\n{EXPECTED_SYSTEM}<|im_end|>\n"
+                   f"<|im_start|>user\n{USER}<|im_end|>\n"
+                   "<|im_start|>assistant\n")
+EXPECTED_ANSWER = ANSWER + "<|im_end|>\n"
 
 
 @pytest.fixture(scope="module")
