@@ -9,7 +9,8 @@ depend on the other episodes of the batch (the sampler is batch invariant on CPU
 ``closed_loop(...)`` runs one planner (a checkpoint, a baseline or the expert replay) on
 ``planning_eval.synthetic.generate_episodes(num, seed, duration=...)`` and writes
 ``OUT/closed_loop.json`` (the metrics of ``planning_eval.closed_loop.simulate`` plus what ran) and
-``OUT/closed_loop.png`` (the first episodes' driven paths against the expert's).
+``OUT/closed_loop.png`` (the first episodes' driven paths against the expert's, over the boxes of
+the objects the drive came near: ``planning_eval.closed_loop.near_drive_view``).
 """
 from __future__ import annotations
 
@@ -74,5 +75,6 @@ def closed_loop(*, out, checkpoint=None, baseline=None, episodes: int = 32, seed
     name = Path(checkpoint).name if checkpoint else baseline
     from planning_eval.figures import plot_closed_loop
 
-    plot_closed_loop(eps[:figure_episodes], {name: run.xy[:figure_episodes]}, out / "closed_loop.png")
+    shown = [sim.near_drive_view(ep, run.xy[e]) for e, ep in enumerate(eps[:figure_episodes])]
+    plot_closed_loop(shown, {name: run.xy[:figure_episodes]}, out / "closed_loop.png")
     return result

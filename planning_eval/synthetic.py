@@ -171,7 +171,7 @@ def _ego(rng, f: int, grid: np.ndarray = _T, i0: int = _I0):
     return pos, v, s, kappa, a_f, a_h
 
 
-def _objects(rng, f: int, m: int, v0, s_ego, times=None):
+def _objects(rng, f: int, m: int, v0, s_ego, times=None, *, return_role: bool = False):
     """Object slots (F, M): class, role, box at t = 0 and true (unmasked) positions at ``times``.
 
     ``times`` defaults to t = 0, 0.5, ..., 3 s; ``s_ego`` is the ego's arc length at those times (the
@@ -232,7 +232,7 @@ def _objects(rng, f: int, m: int, v0, s_ego, times=None):
     dist = np.where(lead[..., None], s_ego[:, None, :] * uni(0.85, 1.15)[..., None], dist)
     heading = np.stack([-np.sin(yaw), np.cos(yaw)], -1)  # (F, M, 2)
     pos = np.stack([x, y], -1)[:, :, None] + dist[..., None] * heading[:, :, None]  # (F, M, T, 2)
-    return active, cls, wlh, yaw, pos
+    return (active, cls, wlh, yaw, pos, role) if return_role else (active, cls, wlh, yaw, pos)
 
 
 def generate_frames(num: int, seed: int, *, max_objects: int = 32) -> Frames:
@@ -325,7 +325,11 @@ def generate_frames(num: int, seed: int, *, max_objects: int = 32) -> Frames:
 
 
 EPISODE_DT = 0.1  # s, the time step of an episode's arrays (and of the closed-loop simulation)
-_EP_HALF = 5  # EPISODE_DT steps per 0.5 s
+EPISODE_HALF = 5  # EPISODE_DT steps per 0.5 s (the waypoint spacing; closed_loop uses it too)
+ANNOTATION_RANGE = 51.2  # m: a frame record holds the objects centred within +-51.2 m of the ego (x and y);
+# its prompt prints those of them within prompt.PERCEPTION_RANGE (20 m) and not behind
+ROAD_TILE = 72.0  # m of road per draw of the object model (its window, y in -30 ... 42 m)
+EPISODE_MAX_SPEED = 20.0  # m/s, the ego's speed cap (``_ego``): sizes how far the road is populated
 _EP_I0 = 20  # index of t = 0 (the arrays start at t = -2 s)
 
 
@@ -351,6 +355,7 @@ class Episode:
     obj_yaw: np.ndarray  # (M,) heading (constant: objects move along it)
     obj_xy: np.ndarray  # (M, S, 2) box centres
     obj_valid: np.ndarray  # (M, S) bool: the object is annotated at that step
+    obj_tile: np.ndarray | None = None  # (M,) int: 0 drawn around the ego at t = 0, j: the road tile j
     dt: float = EPISODE_DT
     i0: int = _EP_I0
 
@@ -361,7 +366,7 @@ class Episode:
 
 
 def generate_episodes(num: int, seed: int, *, duration: float = 8.0, max_objects: int = 32,
-                      margin: float = 0.25) -> list[Episode]:
+                      margin: float = 0.25, road_tiles: bool = True) -> list[Episode]:
     """``num`` closed-loop episodes of ``duration`` s from the frames' generative model.
 
     The ego's manoeuvre mix, speed and curvature model and the objects' placement and motion are
@@ -371,6 +376,17 @@ def generate_episodes(num: int, seed: int, *, duration: float = 8.0, max_objects
     oriented ego box (centre 0.5 m ahead of the position) at any step of [0, duration], or an earlier
     object at t = 0, are removed, so the expert never collides. 5% of the objects stop being
     annotated at a random time and 2% within the first second (validity is a prefix in time).
+
+    ``road_tiles``: the t = 0 draw covers the frame model's window (about -30 ... 42 m along the road);
+    the ego drives out of it in seconds. With road tiles the rest of the road is populated too, as a
+    log's would be: more independent draws of the same object model (roles, classes, placement,
+    speeds), ``ROAD_TILE`` (72 m) of road each, laid along the expert route (one behind, and ahead as
+    far as the ego can drive in ``duration`` at 20 m/s plus ``ANNOTATION_RANGE``), all at t = 0 and
+    moving from there; none holds a second lead vehicle, none lies within ``ANNOTATION_RANGE`` of the ego
+    at t = 0. So agents enter the frame records later (parked cars and pedestrians ahead, traffic that
+    overtakes from behind, oncoming traffic, crossers) and leave them. They are drawn after everything
+    else, so the objects at t = 0, and the first frames, are those of ``road_tiles=False``
+    (``Episode.obj_tile`` is 0 for them).
     """
     if num < 0 or max_objects < 1 or duration <= 0:
         raise ValueError(f"num >= 0, max_objects >= 1 and duration > 0 required, got {num}, {max_objects}, {duration}")
@@ -412,6 +428,11 @@ def generate_episodes(num: int, seed: int, *, duration: float = 8.0, max_objects
                      np.where(u < 0.07, rng.uniform(0.0, duration + 3.0, (f, m)), np.inf))
     valid = t[None, None, :] <= t_end[..., None] + 1e-9  # (F, M, S)
     z = rng.normal(-0.9, 0.3, (f, m))
+    tile = np.zeros((f, m), np.int64)
+    if road_tiles:  # drawn after everything above, so the objects of t = 0 are those of road_tiles=False
+        cls, wlh, yaw, opos, keep, valid, z, tile = _road_tiles(
+            rng, (cls, wlh, yaw, opos, keep, valid, z, tile), v[:, _I0], t, xy, yaw_e, s[:, sub], eb, steps,
+            duration=duration, margin=margin)
     out = []
     for i, tok in enumerate(tokens):
         k = np.nonzero(keep[i])[0]
@@ -420,8 +441,75 @@ def generate_episodes(num: int, seed: int, *, duration: float = 8.0, max_objects
             ego_xy=xy[i].copy(), ego_yaw=yaw_e[i].copy(), ego_speed=speed[i].copy(),
             names=np.array([CLASSES[_CLASS_NAMES[j]][0] for j in cls[i, k]], dtype="<U40"),
             obj_wlh=wlh[i, k].copy(), obj_z=z[i, k] + wlh[i, k, 2] / 2, obj_yaw=yaw[i, k].copy(),
-            obj_xy=opos[i, k].copy(), obj_valid=valid[i, k].copy()))
+            obj_xy=opos[i, k].copy(), obj_valid=valid[i, k].copy(), obj_tile=tile[i, k].copy()))
     return out
+
+
+def _route_pose(xy: np.ndarray, yaw: np.ndarray, s: np.ndarray, target: np.ndarray):
+    """Pose (F, 2), (F,) at arc length ``target`` (F,) along the route sampled as xy (F, S, 2), yaw (F, S),
+    arc length s (F, S, non-decreasing); beyond either end, straight on along the end's heading."""
+    f, n = s.shape
+    rows = np.arange(f)
+    k = np.clip((s < target[:, None]).sum(-1), 1, n - 1)  # s[k-1] < target <= s[k] inside the route
+    ds = s[rows, k] - s[rows, k - 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        w = np.clip(np.where(ds > 0, (target - s[rows, k - 1]) / ds, 0.0), 0.0, 1.0)
+    p = xy[rows, k - 1] + w[:, None] * (xy[rows, k] - xy[rows, k - 1])
+    th = yaw[rows, k - 1] + w * (yaw[rows, k] - yaw[rows, k - 1])
+    for end, beyond in ((0, target < s[:, 0]), (n - 1, target > s[:, -1])):
+        th = np.where(beyond, yaw[:, end], th)
+        head = np.stack([-np.sin(yaw[:, end]), np.cos(yaw[:, end])], -1)
+        p = np.where(beyond[:, None], xy[:, end] + (target - s[:, end])[:, None] * head, p)
+    return p, th
+
+
+def _road_tiles(rng, base, v0, t, xy, yaw_e, s_route, eb, steps, *, duration, margin):
+    """More objects along the road: ``base`` (the t = 0 draw: cls, wlh, yaw, pos, keep, valid, z, tile)
+    extended by independent draws of ``_objects`` (the same role, class, placement and motion model,
+    same ego speed v0) in the frames of the expert route at arc length ``ROAD_TILE`` x j, j = -1 and
+    1 ... J (straight on past the route's ends), placed at t = 0 and moving from there. No tile has a
+    lead vehicle (the episode's lead is the t = 0 draw's). A tile object is dropped when it lies within
+    ``ANNOTATION_RANGE`` of the ego at t = 0 (the t = 0 draw stands for the world there), overlaps the
+    expert's box at a simulated step (by ``margin``), or overlaps at t = 0 an earlier object (the t = 0
+    draw's first, then the tiles' in order); annotation drop-outs as in the t = 0 draw."""
+    f, m = base[4].shape
+    n_ahead = int(np.ceil((EPISODE_MAX_SPEED * duration + ANNOTATION_RANGE) / ROAD_TILE))
+    parts = [base]
+    for j in [-1, *range(1, n_ahead + 1)]:
+        active, cls, wlh, yaw, opos, role = _objects(rng, f, m, v0, np.zeros((f, t.size)), t, return_role=True)
+        u = rng.random((f, m))
+        t_end = np.where(u < 0.02, rng.uniform(0.0, 1.0, (f, m)),
+                         np.where(u < 0.07, rng.uniform(0.0, duration + 3.0, (f, m)), np.inf))
+        z = rng.normal(-0.9, 0.3, (f, m))
+        origin, rot = _route_pose(xy, yaw_e, s_route, np.full(f, ROAD_TILE * j))
+        c, sn = np.cos(rot)[:, None, None], np.sin(rot)[:, None, None]
+        gpos = np.stack([opos[..., 0] * c - opos[..., 1] * sn, opos[..., 0] * sn + opos[..., 1] * c], -1)
+        gpos = gpos + origin[:, None, None]
+        keep = active & (role != ROLES.index("lead")) & (np.abs(gpos[:, :, _EP_I0]).max(-1) > ANNOTATION_RANGE)
+        parts.append((cls, wlh, yaw + rot[:, None], gpos, keep, t[None, None, :] <= t_end[..., None] + 1e-9, z,
+                      np.full((f, m), j)))
+    cls, wlh, yaw, pos, keep, valid, z, tile = (np.concatenate(x, 1) for x in zip(*parts))
+    box0 = np.concatenate([pos[:, :, _EP_I0], wlh[..., :2], yaw[..., None]], -1)  # (F, M', 5) at t = 0
+    fa, ma = np.nonzero(keep & (tile != 0))
+    if fa.size:
+        ob = np.concatenate([pos[fa, ma][:, steps], np.broadcast_to(wlh[fa, ma, None, :2], (fa.size, steps.size, 2)),
+                             np.broadcast_to(yaw[fa, ma, None, None], (fa.size, steps.size, 1))], -1)
+        hit = rectangles_overlap(ob, eb[fa], margin).any(-1)
+        keep[fa[hit], ma[hit]] = False
+    radius = np.hypot(wlh[..., 0], wlh[..., 1]) / 2
+    for e in range(f):  # pairs (later tile object, any earlier kept object) closer than their circumradii
+        k = np.nonzero(keep[e])[0]
+        later = k[tile[e, k] != 0]
+        if later.size == 0:
+            continue
+        b = box0[e]
+        d = np.hypot(*(b[later][:, None, :2] - b[k][None, :, :2]).transpose(2, 0, 1))  # (later, kept)
+        near = d < radius[e][later][:, None] + radius[e][k][None] + 2 * 1.5 * 0.05  # both grown by the margin
+        li, ki = np.nonzero(near & (k[None] < later[:, None]))
+        if li.size:
+            clash = rectangles_overlap(b[later[li]], b[k[ki]], 0.05)
+            keep[e, later[li][clash]] = False
+    return cls, wlh, yaw, pos, keep, valid, z, tile
 
 
 def _manoeuvre_of(kappa, v, a_f) -> np.ndarray:
@@ -446,7 +534,7 @@ def episode_first_frame(ep: Episode) -> dict:
     (longitudinal acceleration, v * yaw rate); yaw rate and acceleration as backward differences over
     one step; curvature = yaw rate / v, 0 below 0.1 m/s) and no sensor noise.
     """
-    i0, h = ep.i0, _EP_HALF
+    i0, h = ep.i0, EPISODE_HALF
     his = ep.ego_xy[i0 - 4 * h : i0 + 1 : h].astype(np.float32)
     fut = ep.ego_xy[i0 : i0 + 6 * h + 1 : h].astype(np.float32)
     yaw_rate = (ep.ego_yaw[i0] - ep.ego_yaw[i0 - 1]) / ep.dt
@@ -457,10 +545,11 @@ def episode_first_frame(ep: Episode) -> dict:
 def episode_record(ep: Episode, i: int, his, fut, v, yaw_rate, acc, to_frame, yaw_offset) -> dict:
     """The frame record of step ``i`` (cached_nuscenes_info layout, float32) from the ego's history
     and future (float32, already in the frame: his (5, 2), fut (7, 2), fut[0] the origin), its speed,
-    yaw rate and acceleration, and the objects annotated at ``i``, mapped into the frame by
-    ``to_frame`` (global (..., 2) points -> frame points) with headings less ``yaw_offset``. Shared by
+    yaw rate and acceleration, and the objects annotated at ``i`` whose centre is then within
+    ``ANNOTATION_RANGE`` of the ego in x and y, mapped into the frame by ``to_frame`` (global (..., 2)
+    points -> frame points) with headings less ``yaw_offset``. Shared by
     ``episode_first_frame`` and ``planning_eval.closed_loop.frame_record``."""
-    h = _EP_HALF
+    h = EPISODE_HALF
     if np.any(np.abs(fut[:, 0]) >= 2.0) and fut[-1, 0] == 0:
         fut[-1, 0] = np.float32(0.01)  # the meta action is undefined there (prompt.py)
     kappa = yaw_rate / v if v > 0.1 else 0.0
@@ -468,8 +557,10 @@ def episode_record(ep: Episode, i: int, his, fut, v, yaw_rate, acc, to_frame, ya
     cmd = np.zeros(3, np.float32)
     cmd[0 if fut[-1, 0] >= 2.0 else 1 if fut[-1, 0] <= -2.0 else 2] = 1
     k = np.nonzero(ep.obj_valid[:, i])[0]
-    n = k.size
     pts = to_frame(ep.obj_xy[k, i : i + 6 * h + 1 : h])  # (n, 7, 2)
+    seen = np.abs(pts[:, 0]).max(-1) <= ANNOTATION_RANGE  # annotated now: within range of the ego
+    k, pts = k[seen], pts[seen]
+    n = k.size
     mask = ep.obj_valid[k, i + h : i + 6 * h + 1 : h]  # (n, 6)
     boxes = np.zeros((n, 7), np.float32)
     boxes[:, :2] = pts[:, 0]

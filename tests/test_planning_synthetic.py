@@ -103,3 +103,25 @@ def test_deterministic():
         for k, v in a.records[t].items():
             np.testing.assert_array_equal(v, b.records[t][k])
     np.testing.assert_array_equal(a.boxes, b.boxes)
+
+
+def test_episode_road_tiles_leave_the_first_frames_unchanged():
+    """Road tiles (generate_episodes) are drawn after everything else: the first frames, the ego and
+    the t = 0 objects are those of road_tiles=False; the tiles lie outside the annotation range at t = 0,
+    carry no lead vehicle, and are laid along the expert route."""
+    from planning_eval.prompt import render_messages
+    from planning_eval.synthetic import ANNOTATION_RANGE, episode_first_frame, generate_episodes
+
+    tiled, plain = generate_episodes(12, seed=3), generate_episodes(12, seed=3, road_tiles=False)
+    extra = 0
+    for a, b in zip(tiled, plain):
+        np.testing.assert_array_equal(a.ego_xy, b.ego_xy)
+        fa, fb = episode_first_frame(a), episode_first_frame(b)
+        assert render_messages(fa) == render_messages(fb)
+        for k in fb:
+            np.testing.assert_array_equal(fa[k], fb[k])
+        tile = a.obj_tile != 0
+        extra += tile.sum()
+        assert np.all(np.abs(a.obj_xy[tile, a.i0]).max(-1) > ANNOTATION_RANGE)
+        assert set(np.unique(a.obj_tile[tile])) <= {-1, 1, 2, 3, 4}
+    assert extra > 12 * 20  # about 40 more objects per episode
