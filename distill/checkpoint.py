@@ -1,8 +1,11 @@
 """Training checkpoints: an HF model directory plus the state to resume exactly.
 
-Layout of ``RUN/epoch_<k>/`` and ``RUN/step_<n>/``:
-  * ``config.json``, ``model.safetensors`` (``distill.checkpoint_io``: HF names, loads in
-    ``transformers.AutoModelForCausalLM``), the tokenizer files and chat template;
+Layout of ``RUN/epoch_<k>/`` and ``RUN/step_<n>/`` (layout 2, ``LAYOUT_VERSION``):
+  * ``config.json``, ``model.safetensors`` (``distill.checkpoint_io``: HF names, consolidated, loads in
+    ``transformers.AutoModelForCausalLM``), the tokenizer files and chat template. The weights' dtype
+    is ``checkpoint.dtype``: "source" (default) = the dtype that the student's source config.json
+    declares (bfloat16 for the Qwen3 releases, float32 for the model presets), or float32 / bfloat16;
+    config.json's ``dtype`` / ``torch_dtype`` says which;
   * the stop tokens where ``transformers`` generation reads them, so a checkpoint generates
     correctly outside the project: ``config.json`` has ``eos_token_id`` ``<|im_end|>`` and
     ``pad_token_id`` ``<|endoftext|>`` (ids a loaded real Qwen3 config already had are kept), and
@@ -10,23 +13,47 @@ Layout of ``RUN/epoch_<k>/`` and ``RUN/step_<n>/``:
     the run's sampling settings (do_sample, temperature, top_k, top_p, max_new_tokens), over the
     fields of the source model's own generation_config.json (``base_generation``);
   * ``run_config.json``: the resolved ``RunConfig``;
-  * ``trainer_state.pt`` (if ``checkpoint.save_state``): step, epoch, optimizer (full, FQN-keyed),
-    scheduler, RNG states (torch, CUDA, python, numpy) and the data position (= the global step:
-    the batch plan of ``distill.batcher`` is a pure function of the step).
-The directory is written under a temporary name next to its destination (``.NAME.tmp-*``) and
-moved into place with ``os.replace``, so a killed run never leaves a half-written checkpoint under a
-final name; an older checkpoint of the same name is first moved aside (``.NAME.old-*``), and put
-back by ``distill.run_dir`` if the process died before the new one was in place. Loading a resume
-state admits tensors and plain containers only (``torch.load(weights_only=True)``).
+  * ``checkpoint.json`` (``INFO_FILE``, written last): layout version, step, epoch, world size, the
+    safetensors dtype, the training data's fingerprint and ``resume`` (the resume folder's name, null
+    with ``checkpoint.save_state=false``). ``latest_checkpoint`` reads only this file;
+  * ``resume/`` (``RESUME_DIR``, with ``checkpoint.save_state``):
+      - ``dcp/``: a ``torch.distributed.checkpoint`` folder (``.metadata``, ``__<rank>_0.distcp``) with
+        ``{"model": fp32 master weights, "optim": AdamW state}``, FQN-keyed; each rank writes and reads
+        only its own shards, and DCP reshards on load, so it resumes on another world size;
+      - ``scheduler.pt`` (rank 0): the LR schedule's state;
+      - ``rng_<rank>.pt``: each rank's RNG states (torch CPU, CUDA of the rank's device, python,
+        numpy as tensors). A rank with no file of its own (resumed on more ranks) takes rank 0's.
+    The data position is the step: the batch plan of ``distill.batcher`` is a pure function of it.
+
+Written once per save: when an epoch checkpoint and a step checkpoint fall on the same step, the
+first name (``epoch_<k>``) is written and the second is a directory of hard links to its files
+(a copy where the filesystem has no hard links): one write of the weights and of the state, two
+complete directories that can be deleted or moved independently. Every writer of this project
+replaces files (temp + ``os.replace``) and never edits one in place, which is what hard links need.
+
+Atomic: the whole directory is written under a temporary name next to its destination
+(``.NAME.tmp-*``; rank 0 creates it and broadcasts its name, every rank writes its shards and RNG
+file into it) and moved into place by rank 0 with ``os.replace`` after all ranks have finished, so
+a killed run never leaves a half-written checkpoint under a final name; an older checkpoint of the
+same name is first moved aside (``.NAME.old-*``), and put back by ``distill.run_dir`` if the
+process died before the new one was in place. An error on any rank is raised on every rank. The
+waits are collectives under the process group's timeout (``dist.timeout_minutes``).
+
+The old layout (layout 1: one ``trainer_state.pt`` with the full, FQN-keyed optimizer, rank 0's RNG,
+no ``checkpoint.json``) still resumes: every rank loads the full optimizer state (host memory of a
+full AdamW state per rank), and the run's next checkpoints are written in layout 2. Resume files
+admit tensors and plain containers only (``torch.load(weights_only=True)``).
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import pickle
 import random
 import shutil
 import tempfile
+import warnings
 
 import numpy as np
 import torch
@@ -34,13 +61,21 @@ import torch
 from distill.config import RunConfig, from_dict, to_dict
 from planning_eval.files import atomic_write_text, disk_full, umask_mode
 
-__all__ = ["save_checkpoint", "with_stop_ids", "generation_config", "read_generation_config", "write_run_config",
-           "atomic_write_text", "load_trainer_state", "load_run_config", "rng_state", "set_rng_state",
-           "latest_checkpoint", "STATE_FILE", "RUN_CONFIG_FILE", "GENERATION_CONFIG_FILE"]
+__all__ = ["save_checkpoint", "save_training_checkpoint", "load_resume_state", "read_checkpoint_info",
+           "resumable", "export_dtype", "with_stop_ids", "generation_config", "read_generation_config",
+           "write_run_config", "atomic_write_text", "load_trainer_state", "load_run_config", "rng_state",
+           "set_rng_state", "latest_checkpoint", "STATE_FILE", "INFO_FILE", "RESUME_DIR", "LAYOUT_VERSION",
+           "RUN_CONFIG_FILE", "GENERATION_CONFIG_FILE"]
 
-STATE_FILE = "trainer_state.pt"
+STATE_FILE = "trainer_state.pt"  # layout 1 (before DCP): the whole resume state in one file
+INFO_FILE = "checkpoint.json"
+RESUME_DIR = "resume"
+LAYOUT_VERSION = 2
 RUN_CONFIG_FILE = "run_config.json"
 GENERATION_CONFIG_FILE = "generation_config.json"
+_DCP_DIR = "dcp"
+_SCHEDULER_FILE = "scheduler.pt"
+_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 
 
 def with_stop_ids(model_config, tokenizer):
@@ -88,23 +123,61 @@ def read_generation_config(model_dir: str | os.PathLike) -> dict | None:
     return d
 
 
-def rng_state() -> dict:
-    """Every RNG's state in tensors and plain containers (what ``torch.load(weights_only=True)`` reads)."""
+def export_dtype(choice: str, source: str) -> torch.dtype:
+    """The dtype of a checkpoint's model.safetensors for ``checkpoint.dtype`` = ``choice``;
+    "source": the dtype that the student ``source`` (a model preset or a model directory) declares."""
+    if choice in ("float32", "bfloat16"):
+        return _DTYPES[choice]
+    if choice != "source":
+        raise ValueError(f"checkpoint.dtype must be one of ('source', 'float32', 'bfloat16'), got {choice!r}")
+    from distill.presets import MODEL_PRESETS, model_preset
+    from distill.qwen3_config import Qwen3Config
+
+    declared = (model_preset(source) if source in MODEL_PRESETS else Qwen3Config.from_json(source)).torch_dtype
+    if declared not in _DTYPES:
+        raise ValueError(f"checkpoint.dtype=source: {source} declares dtype {declared!r}, which a checkpoint is not "
+                         "written in; pass --checkpoint.dtype=float32 or --checkpoint.dtype=bfloat16")
+    return _DTYPES[declared]
+
+
+def rng_state(cuda_devices=None) -> dict:
+    """Every RNG's state in tensors and plain containers (what ``torch.load(weights_only=True)`` reads).
+    ``cuda``: {device index: state} for ``cuda_devices`` (default: the current device) when CUDA is
+    in use by this process (never initialises CUDA, nor a context on a device the process does not use)."""
     kind, keys, pos, has_gauss, cached = np.random.get_state()
+    cuda = None
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        devices = [torch.cuda.current_device()] if cuda_devices is None else list(cuda_devices)
+        cuda = {int(i): torch.cuda.get_rng_state(int(i)) for i in devices}
     return {"torch": torch.get_rng_state(), "python": random.getstate(),
             "numpy": {"kind": str(kind), "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
                       "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
-            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None}
+            "cuda": cuda}
 
 
-def set_rng_state(state: dict) -> None:
+def set_rng_state(state: dict) -> list[int]:
+    """Restore ``rng_state()``'s states; returns the CUDA devices restored. The CUDA states are
+    restored only for devices this process has (a state saved with more devices, or on a GPU
+    machine and resumed on CPU, restores what is present and skips the rest). The old layout's list
+    (``torch.cuda.get_rng_state_all``) counts as devices 0, 1, ..."""
     torch.set_rng_state(state["torch"])
-    random.setstate(state["python"])
+    python = state["python"]
+    random.setstate((python[0], tuple(python[1]), python[2]))
     n = state["numpy"]
     np.random.set_state((n["kind"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"],
                          n["cached_gaussian"]))
-    if state.get("cuda") is not None and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
+    cuda = state.get("cuda")
+    if cuda is None or not torch.cuda.is_available():
+        return []
+    if isinstance(cuda, (list, tuple)):
+        cuda = dict(enumerate(cuda))
+    present = torch.cuda.device_count()
+    restored = []
+    for i, s in sorted(cuda.items()):
+        if 0 <= int(i) < present:
+            torch.cuda.set_rng_state(s, int(i))
+            restored.append(int(i))
+    return restored
 
 
 def write_run_config(path: str, cfg: RunConfig) -> None:
@@ -116,64 +189,202 @@ FAULT_ENV = "DRIVE_DISTILL_FAULT"
 
 def _fault_point(path: str, point: str) -> None:
     """Fault injection for the tests: with ``DRIVE_DISTILL_FAULT=<checkpoint name>:<point>`` the
-    process dies (as ``kill -9`` would) at that point of writing that checkpoint. Points: ``weights``
-    (weights written, the rest not), ``state`` (all files written, not yet moved into place), ``swap``
-    (an older checkpoint of the same name moved aside, the new one not yet in place)."""
+    process dies (as ``kill -9`` would) at that point of writing that checkpoint. Points: ``resume``
+    (the resume state of every rank written, the model directory not), ``weights`` (the resume state
+    and model.safetensors written, the rest not), ``state`` (all files written, not yet moved into
+    place), ``swap`` (an older checkpoint of the same name moved aside, the new one not yet in
+    place). A name written as hard links to another passes ``weights`` and ``state`` too."""
     if os.environ.get(FAULT_ENV) == f"{os.path.basename(path)}:{point}":
         os._exit(137)
 
 
-def save_checkpoint(path: str | os.PathLike, *, model_state: dict, model_config, tokenizer,
-                    run_config: RunConfig | None, trainer_state: dict | None = None,
-                    base_generation: dict | None = None) -> None:
-    """Write one checkpoint directory atomically (call on rank 0 only).
+def _new_temp(path: str) -> str:
+    parent = os.path.dirname(path)
+    os.makedirs(parent, exist_ok=True)
+    tmp = tempfile.mkdtemp(dir=parent, prefix="." + os.path.basename(path) + ".tmp-")
+    os.chmod(tmp, umask_mode(directory=True))  # mkdtemp makes it owner-only
+    return tmp
 
-    Args:
-        model_state: full state dict, our parameter names (``distill.model.CausalLM``), any device.
-        model_config: ``distill.model.Qwen3Config`` of the student.
-        tokenizer: a ``transformers`` tokenizer (saved with its chat template).
-        run_config: written as run_config.json, its sampling settings into generation_config.json;
-            None for a model directory that no run wrote (no run_config.json, stop ids only).
-        trainer_state: the resume state, or None to write a model-only checkpoint.
-        base_generation: the source model's generation_config.json fields, kept where ours are silent.
-    """
+
+def _move_into_place(tmp: str, path: str) -> None:
+    """``tmp`` -> ``path``; an older ``path`` is moved aside first and removed once the new one is in."""
+    if os.path.exists(path):  # replacing an older checkpoint of the same name
+        old = tempfile.mkdtemp(dir=os.path.dirname(path), prefix="." + os.path.basename(path) + ".old-")
+        os.replace(path, os.path.join(old, "x"))
+        _fault_point(path, "swap")
+        os.replace(tmp, path)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(tmp, path)
+
+
+def _write_model_dir(tmp: str, path: str, *, model_state: dict, model_config, tokenizer, run_config,
+                     base_generation) -> None:
+    """The HF part of a checkpoint into ``tmp`` (``path``: its final name, for the fault points)."""
     import dataclasses
 
     from distill.checkpoint_io import save_hf_checkpoint
     from distill.tokenizer import save_tokenizer
 
+    dtype = str(next(iter(model_state.values())).dtype).replace("torch.", "")
+    config = dataclasses.replace(with_stop_ids(model_config, tokenizer), torch_dtype=dtype)
+    save_hf_checkpoint(tmp, config.to_hf_dict(), model_state)
+    _fault_point(path, "weights")
+    save_tokenizer(tokenizer, tmp)
+    gen = generation_config(tokenizer, None if run_config is None else run_config.sampling, base_generation)
+    atomic_write_text(os.path.join(tmp, GENERATION_CONFIG_FILE), json.dumps(gen, indent=2) + "\n")
+    if run_config is not None:
+        write_run_config(os.path.join(tmp, RUN_CONFIG_FILE), run_config)
+
+
+def save_checkpoint(path: str | os.PathLike, *, model_state: dict, model_config, tokenizer,
+                    run_config: RunConfig | None, base_generation: dict | None = None) -> None:
+    """Write one model directory atomically, no resume state (one process; the trainer writes its
+    checkpoints with ``save_training_checkpoint``).
+
+    Args:
+        model_state: full state dict, our parameter names (``distill.model.CausalLM``), any device;
+            written in its dtype.
+        model_config: ``distill.model.Qwen3Config`` of the student.
+        tokenizer: a ``transformers`` tokenizer (saved with its chat template).
+        run_config: written as run_config.json, its sampling settings into generation_config.json;
+            None for a model directory that no run wrote (no run_config.json, stop ids only).
+        base_generation: the source model's generation_config.json fields, kept where ours are silent.
+    """
     path = os.path.abspath(os.fspath(path))
-    parent = os.path.dirname(path)
-    os.makedirs(parent, exist_ok=True)
-    tmp = tempfile.mkdtemp(dir=parent, prefix="." + os.path.basename(path) + ".tmp-")
+    tmp = None
     try:
-        os.chmod(tmp, umask_mode(directory=True))  # mkdtemp makes it owner-only
-        dtype = str(next(iter(model_state.values())).dtype).replace("torch.", "")
-        config = dataclasses.replace(with_stop_ids(model_config, tokenizer), torch_dtype=dtype)
-        save_hf_checkpoint(tmp, config.to_hf_dict(), model_state)
-        _fault_point(path, "weights")
-        save_tokenizer(tokenizer, tmp)
-        gen = generation_config(tokenizer, None if run_config is None else run_config.sampling, base_generation)
-        atomic_write_text(os.path.join(tmp, GENERATION_CONFIG_FILE), json.dumps(gen, indent=2) + "\n")
-        if run_config is not None:
-            write_run_config(os.path.join(tmp, RUN_CONFIG_FILE), run_config)
-        if trainer_state is not None:
-            torch.save(trainer_state, os.path.join(tmp, STATE_FILE))
+        tmp = _new_temp(path)
+        _write_model_dir(tmp, path, model_state=model_state, model_config=model_config, tokenizer=tokenizer,
+                         run_config=run_config, base_generation=base_generation)
         _fault_point(path, "state")
-        if os.path.exists(path):  # replacing an older checkpoint of the same name
-            old = tempfile.mkdtemp(dir=parent, prefix="." + os.path.basename(path) + ".old-")
-            os.replace(path, os.path.join(old, "x"))
-            _fault_point(path, "swap")
-            os.replace(tmp, path)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, path)
+        _move_into_place(tmp, path)
     except BaseException as e:
-        shutil.rmtree(tmp, ignore_errors=True)
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
         err = disk_full(e, path)
         if err is e:
             raise
         raise err from None
+
+
+def _link_tree(src: str, dst: str, path: str) -> None:
+    """Hard links in ``dst`` to every file under ``src`` (copies where linking fails), the weights first."""
+    for root, dirs, files in os.walk(src):
+        dirs.sort()
+        rel = os.path.relpath(root, src)
+        target = dst if rel == "." else os.path.join(dst, rel)
+        os.makedirs(target, exist_ok=True)
+        for name in sorted(files, key=lambda n: (n != "model.safetensors", n)):
+            a, b = os.path.join(root, name), os.path.join(target, name)
+            try:
+                os.link(a, b)
+            except OSError:  # no hard links here (another filesystem, a FAT volume): a copy
+                shutil.copy2(a, b)
+            if rel == "." and name == "model.safetensors":
+                _fault_point(path, "weights")
+
+
+@contextlib.contextmanager
+def _single_process_quiet():
+    """DCP warns on every save / load without a process group, which is what one process means here."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="torch.distributed is disabled, unavailable or uninitialized")
+        yield
+
+
+def _agree(failed: bool, d, what: str, error: BaseException | None) -> None:
+    """Every rank learns whether any rank failed (a collective under the process group's timeout);
+    then each raises: its own error, or one naming ``what`` and the other rank."""
+    from distill import distributed as dd
+
+    if dd.any_rank(failed, d):
+        if error is not None:
+            raise error
+        raise RuntimeError(f"writing {what} failed on another rank (its log has the error); nothing was moved "
+                           "into place")
+
+
+def save_training_checkpoint(paths, *, model: torch.nn.Module, optim: torch.optim.Optimizer, sched, d,
+                             model_config, tokenizer, run_config: RunConfig, step: int, epoch: float,
+                             dtype: torch.dtype | None = None, save_state: bool = True,
+                             data_fingerprint: dict | None = None, base_generation: dict | None = None) -> None:
+    """Write one training checkpoint under each of ``paths`` (the layout above): collective, every
+    rank calls it with the same arguments.
+
+    Args:
+        paths: the checkpoint directories of this step (``epoch_<k>``, ``step_<n>``); the first is
+            written, the others are hard links to it.
+        model, optim, sched: the (FSDP2-sharded, or plain) student, its AdamW and its LR schedule.
+        d: ``distill.distributed.Dist``.
+        dtype: of model.safetensors (``export_dtype``; None: the parameters' own, fp32).
+        save_state: write ``resume/`` (False: a model directory with its checkpoint.json only).
+        data_fingerprint: ``distill.run_dir.data_fingerprint`` of the training file.
+    """
+    import torch.distributed.checkpoint as dcp
+
+    from distill import distributed as dd
+
+    paths = [os.path.abspath(os.fspath(p)) for p in ([paths] if isinstance(paths, (str, os.PathLike)) else paths)]
+    if not paths:
+        raise ValueError("save_training_checkpoint: no path given")
+    first = paths[0]
+    export = dd.export_state_dict(model, d, dtype)  # collective; full on rank 0 only
+    tmp, error = None, None
+    if d.is_main:
+        try:
+            tmp = _new_temp(first)
+            if save_state:
+                os.makedirs(os.path.join(tmp, RESUME_DIR, _DCP_DIR))
+        except BaseException as e:
+            error = disk_full(e, first)
+    tmp = dd.broadcast_object(tmp, d)
+    if tmp is None:
+        if error is not None:
+            raise error
+        raise RuntimeError(f"rank 0 could not create the temporary directory of {first}")
+    try:
+        error = None
+        if save_state:
+            try:
+                with _single_process_quiet():
+                    dcp.save(dd.resume_state_dict(model, optim), no_dist=not d.enabled,
+                             checkpoint_id=os.path.join(tmp, RESUME_DIR, _DCP_DIR))
+                devices = [d.device.index] if d.device.type == "cuda" else None
+                torch.save(rng_state(devices), os.path.join(tmp, RESUME_DIR, f"rng_{d.rank}.pt"))
+            except BaseException as e:
+                error = disk_full(e, first)
+            _agree(error is not None, d, first, error)
+            _fault_point(first, "resume")
+        if d.is_main:
+            try:
+                _write_model_dir(tmp, first, model_state=export, model_config=model_config, tokenizer=tokenizer,
+                                 run_config=run_config, base_generation=base_generation)
+                if save_state:
+                    torch.save({"scheduler": sched.state_dict()}, os.path.join(tmp, RESUME_DIR, _SCHEDULER_FILE))
+                saved_dtype = str(next(iter(export.values())).dtype).replace("torch.", "")
+                info = {"layout": LAYOUT_VERSION, "step": int(step), "epoch": float(epoch),
+                        "world_size": d.world_size, "dtype": saved_dtype,
+                        "resume": RESUME_DIR if save_state else None, "data_fingerprint": data_fingerprint}
+                atomic_write_text(os.path.join(tmp, INFO_FILE), json.dumps(info, indent=2) + "\n")
+                _fault_point(first, "state")
+                _move_into_place(tmp, first)
+                tmp = None
+                for other in paths[1:]:
+                    link = _new_temp(other)
+                    try:
+                        _link_tree(first, link, other)
+                        _fault_point(other, "state")
+                        _move_into_place(link, other)
+                    except BaseException:
+                        shutil.rmtree(link, ignore_errors=True)
+                        raise
+            except BaseException as e:
+                error = disk_full(e, first)
+        _agree(error is not None, d, first, error)
+    finally:
+        if d.is_main and tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
 
 
 def load_run_config(path: str | os.PathLike) -> RunConfig:
@@ -204,6 +415,7 @@ def _load_state(fn: str) -> dict:
 
 
 def load_trainer_state(path: str | os.PathLike) -> dict:
+    """The old layout's (layout 1) ``trainer_state.pt``: step, optimizer (full), scheduler, rng."""
     fn = os.path.join(os.fspath(path), STATE_FILE)
     if not os.path.isfile(fn):
         raise FileNotFoundError(f"{path} has no {STATE_FILE} (written with checkpoint.save_state=false?)")
@@ -214,16 +426,108 @@ def load_trainer_state(path: str | os.PathLike) -> dict:
     return state
 
 
+def read_checkpoint_info(path: str | os.PathLike) -> dict | None:
+    """``checkpoint.json`` of a checkpoint directory (None when it has none: a model directory, or
+    a checkpoint of the old layout); ValueError naming the file when it is malformed."""
+    fn = os.path.join(os.fspath(path), INFO_FILE)
+    if not os.path.isfile(fn):
+        return None
+    try:
+        with open(fn) as f:
+            info = json.load(f)
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"{fn} is not valid JSON: {e}") from None
+    if not isinstance(info, dict):
+        raise ValueError(f"{fn} must hold a JSON object, got {type(info).__name__}")
+    for key in ("layout", "step", "resume"):
+        if key not in info:
+            raise ValueError(f"{fn} lacks the field {key!r}")
+    if info["layout"] != LAYOUT_VERSION:
+        raise ValueError(f"{fn}: checkpoint layout {info['layout']!r}, this version reads layout {LAYOUT_VERSION} "
+                         f"(and the old {STATE_FILE}); resume it with the version that wrote it")
+    if not isinstance(info["step"], int) or isinstance(info["step"], bool) or info["step"] < 0:
+        raise ValueError(f"{fn}: step must be an integer >= 0, got {info['step']!r}")
+    return info
+
+
+def resumable(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is a checkpoint with a resume state (layout 2, or the old ``trainer_state.pt``)."""
+    path = os.fspath(path)
+    info = read_checkpoint_info(path)
+    if info is not None:
+        return info["resume"] is not None and os.path.isfile(os.path.join(path, info["resume"], _DCP_DIR,
+                                                                          ".metadata"))
+    return os.path.isfile(os.path.join(path, STATE_FILE))
+
+
+def load_resume_state(path: str | os.PathLike, *, model: torch.nn.Module, optim: torch.optim.Optimizer, sched, d,
+                      log=print) -> dict:
+    """Restore ``model`` (its fp32 master weights), ``optim``, ``sched`` and this rank's RNG from the
+    checkpoint ``path`` (collective: every rank calls it). Returns {"step", "data_fingerprint" (None
+    if not recorded), "world_size" (None if not recorded), "layout"}.
+
+    Layout 2: each rank reads its own shards through DCP (resharded when the world size differs)
+    and its own RNG file (rank 0's where it has none). Layout 1 (``trainer_state.pt``): the full
+    optimizer state on every rank; the weights are those the model was built from (the
+    checkpoint's fp32 safetensors)."""
+    import torch.distributed.checkpoint as dcp
+
+    from distill import distributed as dd
+
+    path = os.fspath(path)
+    info = read_checkpoint_info(path)
+    if info is None:
+        if not os.path.isfile(os.path.join(path, STATE_FILE)):
+            raise FileNotFoundError(f"{path} has no resume state: neither {INFO_FILE} nor {STATE_FILE} "
+                                    "(a model directory, not a training checkpoint)")
+        state = load_trainer_state(path)
+        log(f"resuming {path}: a checkpoint of the old layout (one {STATE_FILE}: the full optimizer state is "
+            "loaded on every rank); this run's next checkpoints use the sharded layout")
+        dd.load_optim_state_dict(model, optim, state["optimizer"], d)
+        sched.load_state_dict(state["scheduler"])
+        set_rng_state(state["rng"])
+        return {"step": int(state["step"]), "data_fingerprint": state.get("data_fingerprint"),
+                "world_size": state.get("world_size"), "layout": 1}
+    if info["resume"] is None:
+        raise FileNotFoundError(f"{path} has no resume state: written with checkpoint.save_state=false")
+    folder = os.path.join(path, info["resume"])
+    dcp_dir = os.path.join(folder, _DCP_DIR)
+    if not os.path.isfile(os.path.join(dcp_dir, ".metadata")):
+        raise FileNotFoundError(f"{path}: the resume state {dcp_dir} is missing or incomplete (no .metadata)")
+    state = dd.resume_state_dict(model, optim)
+    try:
+        with _single_process_quiet():
+            dcp.load(state, checkpoint_id=dcp_dir, no_dist=not d.enabled)
+    except Exception as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise ValueError(f"{dcp_dir} is not a readable resume state of this model and optimizer (truncated, "
+                         f"corrupt or another model?): {type(e).__name__}: {first}") from None
+    dd.load_resume_state_dict(model, optim, state)
+    sched.load_state_dict(_load_state(os.path.join(folder, _SCHEDULER_FILE))["scheduler"])
+    saved_world = info.get("world_size")
+    if isinstance(saved_world, int) and saved_world < d.world_size:
+        log(f"{path} was written on {saved_world} rank(s): ranks {saved_world}-{d.world_size - 1} start from rank "
+            "0's RNG state")
+    own = os.path.join(folder, f"rng_{d.rank}.pt")
+    set_rng_state(_load_state(own if os.path.isfile(own) else os.path.join(folder, "rng_0.pt")))
+    return {"step": info["step"], "data_fingerprint": info.get("data_fingerprint"),
+            "world_size": info.get("world_size"), "layout": info["layout"]}
+
+
 def latest_checkpoint(run_dir: str | os.PathLike) -> str | None:
-    """The resumable checkpoint of ``run_dir`` with the highest step, or None."""
+    """The resumable checkpoint of ``run_dir`` with the highest step, or None. The step is read from
+    each ``checkpoint.json``; a checkpoint of the old layout has none, and its ``trainer_state.pt``
+    is loaded for it."""
     best, best_step = None, -1
     run_dir = os.fspath(run_dir)
     if not os.path.isdir(run_dir):
         return None
-    for name in os.listdir(run_dir):
+    for name in sorted(os.listdir(run_dir)):
         p = os.path.join(run_dir, name)
-        if (name.startswith("epoch_") or name.startswith("step_")) and os.path.isfile(os.path.join(p, STATE_FILE)):
-            step = _load_state(os.path.join(p, STATE_FILE))["step"]
-            if step > best_step:
-                best, best_step = p, step
+        if not ((name.startswith("epoch_") or name.startswith("step_")) and os.path.isdir(p)) or not resumable(p):
+            continue
+        info = read_checkpoint_info(p)
+        step = info["step"] if info is not None else int(_load_state(os.path.join(p, STATE_FILE))["step"])
+        if step > best_step:
+            best, best_step = p, step
     return best

@@ -28,7 +28,7 @@ from typing import Any, Literal, Optional
 
 __all__ = [
     "ModelConfig", "DataConfig", "TrainConfig", "GKDConfig", "RLConfig", "SamplingConfig",
-    "CheckpointConfig", "LogConfig", "RunConfig", "METHODS",
+    "CheckpointConfig", "LogConfig", "DistConfig", "RunConfig", "METHODS",
     "apply_overrides", "to_dict", "from_dict", "format_config", "config_diff", "field_docs", "describe",
 ]
 
@@ -223,6 +223,8 @@ class SamplingConfig:
     """Seed each row's rollout from (seed, step, example): tokens independent of batching and ranks."""
     cuda_graph: Optional[bool] = None
     """Replay the rollouts' decode step as CUDA graphs (rollout.GraphPool); None: on when the device is CUDA."""
+    share_prefix: bool = True
+    """Prefill the prompts' common prefix (the system message) once per rollout and share its K/V across rows."""
 
     def __post_init__(self) -> None:
         _check_positive("sampling", "temperature", self.temperature)
@@ -241,10 +243,27 @@ class CheckpointConfig:
     each_epoch: bool = True
     """Write RUN/epoch_<k>/ after each epoch."""
     save_state: bool = True
-    """Save optimizer, scheduler, RNG and data fingerprint for --resume."""
+    """Save the resume state (sharded fp32 weights, optimizer, scheduler, per-rank RNG, step) for --resume."""
+    dtype: Literal["source", "float32", "bfloat16"] = "source"
+    """dtype of each checkpoint's HF model.safetensors: "source" = the dtype the student's source
+    declares (its config.json torch_dtype: bfloat16 for the Qwen3 releases; float32 for the model
+    presets), or float32 / bfloat16. The resume state always keeps the fp32 master weights."""
 
     def __post_init__(self) -> None:
         _check_positive("checkpoint", "every_steps", self.every_steps, allow_zero=True)
+        _check_literals("checkpoint", self)
+
+
+@dataclass(frozen=True)
+class DistConfig:
+    """The process group under torchrun (distill/distributed.py)."""
+
+    timeout_minutes: float = 60.0
+    """Timeout of the process group's collectives (init_process_group), the waits around a checkpoint
+    write included: rank 0 writes the consolidated safetensors while the other ranks wait."""
+
+    def __post_init__(self) -> None:
+        _check_positive("dist", "timeout_minutes", self.timeout_minutes)
 
 
 @dataclass(frozen=True)
@@ -280,6 +299,7 @@ class RunConfig:
     sampling: SamplingConfig = field(default_factory=SamplingConfig)
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
     log: LogConfig = field(default_factory=LogConfig)
+    dist: DistConfig = field(default_factory=DistConfig)
 
     def __post_init__(self) -> None:
         _check_choice("run", "method", self.method, METHODS)
@@ -456,7 +476,8 @@ def format_config(cfg: RunConfig) -> str:
 
 
 # Fields that may differ between a run and its resumption.
-_RESUME_FREE = {"out", "log.every_steps", "log.tqdm", "log.token_metrics", "sampling.cuda_graph"}
+_RESUME_FREE = {"out", "log.every_steps", "log.tqdm", "log.token_metrics", "sampling.cuda_graph",
+                "sampling.share_prefix", "checkpoint.dtype", "dist.timeout_minutes"}
 
 
 def config_diff(a: RunConfig, b: RunConfig, ignore=_RESUME_FREE) -> list[str]:

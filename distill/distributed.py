@@ -1,8 +1,11 @@
 """Process group, FSDP2 sharding and the collectives the training loop needs.
 
 Contract:
-  * ``setup()`` -> ``Dist``: under torchrun (WORLD_SIZE > 1) initialises nccl on CUDA, gloo on CPU;
-    otherwise a single process with no process group. ``Dist.is_main`` gates logging and writes.
+  * ``setup(device, timeout_minutes=60)`` -> ``Dist``: under torchrun (WORLD_SIZE > 1) initialises nccl
+    on CUDA, gloo on CPU, with ``timeout_minutes`` (``dist.timeout_minutes``) as the timeout of every
+    collective, the barriers around a checkpoint write included (rank 0 writes the consolidated
+    safetensors while the others wait); otherwise a single process with no process group.
+    ``Dist.is_main`` gates logging and writes.
   * ``shard_model(model, param_dtype=None)``: FSDP2 ``fully_shard`` per decoder block, then the
     root (the embedding, tied LM head and final norm form one unit), and ``hidden_states``
     registered as an FSDP forward method so the loop can feed (hidden states, ``lm_head_weight``)
@@ -15,8 +18,16 @@ Contract:
     size so that sum-over-global-tokens / N_global is what the shards receive (exact for powers of 2).
   * ``clip_grad_norm`` is the global norm over all shards (one all-reduce), with torch's formula
     coef = min(1, max_norm / (norm + 1e-6)).
+  * ``resume_state_dict`` / ``load_resume_state_dict``: the model and optimizer state for
+    ``torch.distributed.checkpoint`` (DCP), FQN-keyed, each rank holding its own shards (DTensors
+    under FSDP2, plain tensors in one process); DCP reshards on load, so a resume state written on W
+    ranks loads on any other number.
+  * ``export_state_dict(model, d, dtype)``: the consolidated weights for the HF safetensors, one
+    parameter all-gathered at a time, converted to ``dtype`` and kept on rank 0's CPU only.
   * ``model_state_dict`` / ``optim_state_dict`` / ``load_optim_state_dict``: full (unsharded,
-    FQN-keyed) states on CPU, so a checkpoint resumes under any world size.
+    FQN-keyed) states on CPU; what the old checkpoint layout (one ``trainer_state.pt``) holds.
+  * ``broadcast_object``, ``any_rank`` (a barrier that also tells every rank whether any failed):
+    trivial in one process.
 """
 from __future__ import annotations
 
@@ -28,7 +39,11 @@ import torch
 import torch.distributed as dist
 
 __all__ = ["Dist", "setup", "teardown", "shard_model", "fsdp_units", "set_grad_sync", "gather_for_inference",
-           "all_reduce_sum", "clip_grad_norm", "model_state_dict", "optim_state_dict", "load_optim_state_dict"]
+           "all_reduce_sum", "clip_grad_norm", "model_state_dict", "optim_state_dict", "load_optim_state_dict",
+           "resume_state_dict", "load_resume_state_dict", "export_state_dict", "broadcast_object",
+           "any_rank", "DEFAULT_TIMEOUT_MINUTES"]
+
+DEFAULT_TIMEOUT_MINUTES = 60.0  # distill.config.DistConfig.timeout_minutes
 
 
 @dataclass(frozen=True)
@@ -47,8 +62,11 @@ class Dist:
         return self.world_size > 1
 
 
-def setup(device: str | None = None) -> Dist:
-    """Initialise from torchrun's environment; a plain process gets a single-rank ``Dist``."""
+def setup(device: str | None = None, timeout_minutes: float = DEFAULT_TIMEOUT_MINUTES) -> Dist:
+    """Initialise from torchrun's environment; a plain process gets a single-rank ``Dist``.
+    ``timeout_minutes``: the process group's timeout (every collective and barrier)."""
+    if not (isinstance(timeout_minutes, (int, float)) and 0 < timeout_minutes < float("inf")):
+        raise ValueError(f"dist.timeout_minutes must be a finite number > 0, got {timeout_minutes!r}")
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank, local = int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0"))
     use_cuda = torch.cuda.is_available() if device is None else device.startswith("cuda")
@@ -58,7 +76,7 @@ def setup(device: str | None = None) -> Dist:
     if use_cuda:
         torch.cuda.set_device(dev)
     if world > 1 and not dist.is_initialized():
-        dist.init_process_group("nccl" if use_cuda else "gloo", timeout=datetime.timedelta(minutes=30),
+        dist.init_process_group("nccl" if use_cuda else "gloo", timeout=datetime.timedelta(minutes=timeout_minutes),
                                 device_id=dev if use_cuda else None)
     return Dist(rank, world, local, dev)
 
@@ -141,7 +159,8 @@ def clip_grad_norm(params, max_norm: float | None, d: Dist) -> float:
 
 
 def model_state_dict(model: torch.nn.Module, d: Dist) -> dict:
-    """Full CPU state dict (our parameter names); collective under FSDP, valid on every rank."""
+    """Full CPU state dict (our parameter names); collective under FSDP, complete on rank 0 (torch's
+    ``cpu_offload`` keeps the full tensors on rank 0 only)."""
     if not d.enabled:
         return {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
     from torch.distributed.checkpoint.state_dict import StateDictOptions, get_model_state_dict
@@ -160,3 +179,58 @@ def load_optim_state_dict(model: torch.nn.Module, optim: torch.optim.Optimizer, 
     from torch.distributed.checkpoint.state_dict import StateDictOptions, set_optimizer_state_dict
 
     set_optimizer_state_dict(model, optim, optim_state_dict=state, options=StateDictOptions(full_state_dict=True))
+
+
+def resume_state_dict(model: torch.nn.Module, optim: torch.optim.Optimizer) -> dict:
+    """``{"model": ..., "optim": ...}`` for ``dcp.save`` / ``dcp.load``: FQN-keyed, each rank's own
+    shards (no gather). Also what ``dcp.load`` fills in place: a fresh optimizer gets its state
+    initialised first (torch's zero-gradient step at lr 0, which changes no parameter)."""
+    from torch.distributed.checkpoint.state_dict import get_state_dict
+
+    msd, osd = get_state_dict(model, optim)
+    return {"model": msd, "optim": osd}
+
+
+def load_resume_state_dict(model: torch.nn.Module, optim: torch.optim.Optimizer, state: dict) -> None:
+    """Put a ``resume_state_dict`` that ``dcp.load`` filled back into the model and the optimizer."""
+    from torch.distributed.checkpoint.state_dict import set_state_dict
+
+    set_state_dict(model, optim, model_state_dict=state["model"], optim_state_dict=state["optim"])
+
+
+@torch.no_grad()
+def export_state_dict(model: torch.nn.Module, d: Dist, dtype: torch.dtype | None = None) -> dict:
+    """The full weights (our names) on rank 0's CPU, floating tensors in ``dtype`` (None: as they
+    are); empty on the other ranks. Under FSDP one parameter is all-gathered at a time (a
+    collective: every rank calls it), so neither the device nor rank 0's host holds the model in
+    fp32 when ``dtype`` is narrower."""
+    from torch.distributed.tensor import DTensor
+
+    out = {}
+    for name, t in model.state_dict().items():
+        if isinstance(t, DTensor):
+            t = t.full_tensor()
+        if not d.is_main:
+            continue
+        t = t.detach()
+        cast = dtype if dtype is not None and t.is_floating_point() else t.dtype
+        out[name] = t.to("cpu", cast)
+    return out
+
+
+def broadcast_object(obj, d: Dist, src: int = 0):
+    """``obj`` of rank ``src`` on every rank (picklable objects; the object itself in one process)."""
+    if not d.enabled:
+        return obj
+    box = [obj]
+    dist.broadcast_object_list(box, src=src)
+    return box[0]
+
+
+def any_rank(flag: bool, d: Dist) -> bool:
+    """True on every rank when ``flag`` is true on any rank (one all-reduce; a barrier as well)."""
+    if not d.enabled:
+        return bool(flag)
+    t = torch.tensor([1 if flag else 0], dtype=torch.int32, device=d.device)
+    dist.all_reduce(t, op=dist.ReduceOp.SUM)
+    return bool(t.item())

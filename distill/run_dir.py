@@ -5,13 +5,15 @@ Rules (``distill.trainer.train`` applies them on rank 0 before anything is writt
      ``metrics.jsonl``) is refused without ``--resume``; the message names what is there and the two
      ways on (``--resume RUN``, another ``--out``). ``--overwrite`` removes that run's checkpoints and
      metrics first, naming each removal in the log; nothing is ever deleted silently.
-  2. Leftovers of an interrupted atomic write (``.NAME.tmp-*``, ``.NAME.old-*``) are removed when a
-     run starts in the directory, and each removal is logged; an older checkpoint that was moved
-     aside for a replacement that never landed is put back first. Nothing else is touched.
+  2. Leftovers of an interrupted atomic write (``.NAME.tmp-*``, ``.NAME.old-*``; a checkpoint's
+     temporary holds every rank's resume shards) are removed when a run starts in the directory,
+     and each removal is logged; an older checkpoint that was moved aside for a replacement that
+     never landed is put back first. Nothing else is touched.
   3. On resume, ``metrics.jsonl`` keeps the lines up to the resumed step. A torn last line (a write
      cut short by a kill) is dropped with a warning; a malformed line before it is an error.
-  4. The training data's fingerprint (file, size, SHA-256, example count) is stored in the resume
-     state; resuming on data that changed is refused unless ``--allow-data-change``.
+  4. The training data's fingerprint (file, size, SHA-256, example count) is stored in each
+     checkpoint's ``checkpoint.json`` (``trainer_state.pt`` in the old layout); resuming on data that
+     changed is refused unless ``--allow-data-change``.
 """
 from __future__ import annotations
 

@@ -18,8 +18,9 @@ docs/method.md):
      predicting token i+1, backward with gradient sync only on the last micro-batch.
   5. ``optimizer_step``: the step's loss and the global gradient norm must be finite (else
      ``NonFiniteError``, before anything is applied), then clipping, AdamW and the linear schedule.
-  6. ``log_step`` and ``save_checkpoints`` (rank 0): a line per step, ``RUN/metrics.jsonl``, a tqdm
-     bar; checkpoints per epoch and every ``checkpoint.every_steps``.
+  6. ``log_step`` (rank 0): a line per step, ``RUN/metrics.jsonl``, a tqdm bar; ``save_checkpoints``
+     (every rank: its own shards of the resume state through torch.distributed.checkpoint, rank 0
+     the HF model directory): checkpoints per epoch and every ``checkpoint.every_steps``.
 
 Deliberate deviations:
   1. The default normalisation is the global token count (results do not depend on how the batch
@@ -49,15 +50,14 @@ import rollout
 from distill import distributed as dd
 from distill.batcher import Batcher, Row, derive_seed
 from distill.checkpoint import (
-    STATE_FILE,
     atomic_write_text,
+    export_dtype,
     latest_checkpoint,
+    load_resume_state,
     load_run_config,
-    load_trainer_state,
     read_generation_config,
-    rng_state,
-    save_checkpoint,
-    set_rng_state,
+    resumable,
+    save_training_checkpoint,
     write_run_config,
 )
 from distill.config import RunConfig, config_diff, format_config
@@ -153,6 +153,7 @@ class Run:
     metrics_path: str
     last_saved: str | None
     log: object
+    save_dtype: torch.dtype  # of the checkpoints' model.safetensors (checkpoint.dtype)
 
 
 def _sync(device) -> float:
@@ -183,9 +184,12 @@ def _inference_copy(model: CausalLM, device, dtype) -> CausalLM:
 def _resume_checkpoint(cfg: RunConfig, resume: str | None) -> str | None:
     if not resume:
         return None
-    ckpt = resume if os.path.isfile(os.path.join(resume, STATE_FILE)) else latest_checkpoint(resume)
+    if not os.path.isdir(resume):
+        raise FileNotFoundError(f"--resume {resume}: no such directory")
+    ckpt = resume if resumable(resume) else latest_checkpoint(resume)
     if ckpt is None:
-        raise FileNotFoundError(f"--resume {resume}: no checkpoint with {STATE_FILE} found")
+        raise FileNotFoundError(f"--resume {resume}: neither a checkpoint with a resume state nor a run directory "
+                                "holding one (checkpoints written with checkpoint.save_state=false do not resume)")
     diff = config_diff(load_run_config(ckpt), cfg)
     if diff:
         raise ValueError(f"--resume {ckpt} was written by another config (fields {diff} differ)")
@@ -207,7 +211,7 @@ def setup(cfg: RunConfig, *, resume: str | None = None, overwrite: bool = False,
     """The run directory, tokenizer, models, data, optimizer and (with ``resume``) the restored state."""
     cfg.validate_for_training()
     m = method(cfg.method)
-    d = dd.setup(None if cfg.model.device == "auto" else cfg.model.device)
+    d = dd.setup(None if cfg.model.device == "auto" else cfg.model.device, timeout_minutes=cfg.dist.timeout_minutes)
     dtype = compute_dtype(cfg, d.device)
     if cfg.sampling.cuda_graph and d.device.type != "cuda":
         raise ValueError(f"sampling.cuda_graph=true needs a CUDA device, the run's device is {d.device} "
@@ -264,14 +268,14 @@ def setup(cfg: RunConfig, *, resume: str | None = None, overwrite: bool = False,
                               weight_decay=cfg.train.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(optim, lambda s: linear_schedule(s, total, cfg.train.warmup_steps))
     start = 0
-    if ckpt:
-        state = load_trainer_state(ckpt)
-        check_data_fingerprint(state.get("data_fingerprint"), fingerprint, allow_change=allow_data_change,
+    save_dtype = export_dtype(cfg.checkpoint.dtype, cfg.model.student)
+    if ckpt:  # every rank its own shards and RNG (distill.checkpoint)
+        state = load_resume_state(ckpt, model=student, optim=optim, sched=sched, d=d, log=log)
+        check_data_fingerprint(state["data_fingerprint"], fingerprint, allow_change=allow_data_change,
                                checkpoint=ckpt, log=log)
-        dd.load_optim_state_dict(student, optim, state["optimizer"], d)
-        sched.load_state_dict(state["scheduler"])
-        set_rng_state(state["rng"])
-        start = int(state["step"])
+        if state["world_size"] not in (None, d.world_size):
+            log(f"resuming {ckpt}, written on {state['world_size']} ranks, on {d.world_size}")
+        start = state["step"]
 
     metrics_path = os.path.join(cfg.out, "metrics.jsonl")
     if d.is_main:
@@ -285,7 +289,7 @@ def setup(cfg: RunConfig, *, resume: str | None = None, overwrite: bool = False,
                eos=eos_token_ids(tokenizer), pad=pad_token_id(tokenizer), examples=examples, batcher=batcher,
                micro=micro, accum=accum, total=total, optim=optim, sched=sched, start=start, fingerprint=fingerprint,
                base_generation=read_generation_config(source) if os.path.isdir(source) else None,
-               metrics_path=metrics_path, last_saved=ckpt, log=log)
+               metrics_path=metrics_path, last_saved=ckpt, log=log, save_dtype=save_dtype)
 
 
 # ---- the phases of a step ------------------------------------------------------------------------
@@ -326,7 +330,7 @@ def rollout_phase(run: Run, step: int, mbs: list[list[Row]]) -> dict[int, tuple[
             ro = rollout.generate(model, [list(run.examples[r.example].prompt_ids) for r in rows],
                                   max_new_tokens=samp.max_new_tokens, temperature=samp.temperature, top_p=samp.top_p,
                                   top_k=samp.top_k, eos_token_ids=run.eos, pad_token_id=run.pad, seed=seed,
-                                  cuda_graph=cuda_graph)
+                                  cuda_graph=cuda_graph, share_prefix=samp.share_prefix)
             for b, r in enumerate(rows):
                 keep = ro.completion_mask[b]
                 sampled[r.position] = (ro.tokens[b][keep].tolist(), ro.logprobs[b][keep].tolist())
@@ -445,7 +449,9 @@ def log_step(run: Run, rec: dict, bar, t_run: float) -> None:
 
 
 def save_checkpoints(run: Run, done: int, log) -> None:
-    """``epoch_<k>`` at an epoch's end, ``step_<n>`` every ``checkpoint.every_steps`` and at the end."""
+    """``epoch_<k>`` at an epoch's end, ``step_<n>`` every ``checkpoint.every_steps`` and at the end
+    (every rank: each writes its own shards; the model is written once, a second name of the same
+    step is hard links to the first; distill.checkpoint)."""
     cfg, d, per_epoch = run.cfg, run.d, run.batcher.steps_per_epoch
     names = []
     if cfg.checkpoint.each_epoch and done % per_epoch == 0:
@@ -456,20 +462,14 @@ def save_checkpoints(run: Run, done: int, log) -> None:
         names.append(f"step_{done}")  # a run that ends mid-epoch still leaves its final state
     if not names:
         return
-    msd = dd.model_state_dict(run.student, d)
-    osd = dd.optim_state_dict(run.student, run.optim, d) if cfg.checkpoint.save_state else None
-    if d.is_main:
-        state = None if osd is None else {"step": done, "epoch": done / per_epoch, "optimizer": osd,
-                                          "scheduler": run.sched.state_dict(), "rng": rng_state(),
-                                          "world_size": d.world_size, "data_fingerprint": run.fingerprint}
-        for name in names:
-            save_checkpoint(os.path.join(cfg.out, name), model_state=msd, model_config=run.student.config,
-                            tokenizer=run.tokenizer, run_config=cfg, trainer_state=state,
-                            base_generation=run.base_generation)
-            log(f"saved {os.path.join(cfg.out, name)}")
-    run.last_saved = os.path.join(cfg.out, names[-1])
-    if d.enabled:
-        torch.distributed.barrier()
+    paths = [os.path.join(cfg.out, name) for name in names]
+    save_training_checkpoint(paths, model=run.student, optim=run.optim, sched=run.sched, d=d,
+                             model_config=run.student.config, tokenizer=run.tokenizer, run_config=cfg, step=done,
+                             epoch=done / per_epoch, dtype=run.save_dtype, save_state=cfg.checkpoint.save_state,
+                             data_fingerprint=run.fingerprint, base_generation=run.base_generation)
+    for p in paths:
+        log(f"saved {p}" + (f" (hard links to {paths[0]})" if p != paths[0] else ""))
+    run.last_saved = paths[-1]
 
 
 def train_step(run: Run, step: int) -> dict:

@@ -6,6 +6,8 @@ D1: ``torchrun --nproc_per_node 2`` vs one process on the same global batch (4 s
 gkd and rl under ``train.loss_norm=sequence``.
 The teacher replicated (default) and FSDP-sharded (``model.teacher_fsdp``) give the same result.
 D2: the all-gathers of one rollout = one per FSDP unit, independent of the number of new tokens.
+The 2-rank checkpoints hold one DCP shard and one RNG file per rank; resuming them on another world
+size is tests/test_checkpoint_dcp.py.
 This file is also the worker script that torchrun runs (``--worker OUT DATA TEACHER``).
 """
 import dataclasses
@@ -97,7 +99,9 @@ def test_two_ranks_equal_one_process_and_one_gather_per_unit(tmp_path, fixture_d
     data, teacher = fixture_data_dir, sft_teacher_dir
     out2 = str(tmp_path / "two_ranks")
     os.makedirs(out2)
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    # the checkout first on the path: the worker script runs from tests/, and an installed copy may be elsewhere
+    env = {**os.environ, "OMP_NUM_THREADS": "1",
+           "PYTHONPATH": os.pathsep.join([ROOT] + [p for p in [os.environ.get("PYTHONPATH")] if p])}
     proc = subprocess.Popen([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
                              os.path.abspath(__file__), "--worker", out2, data, teacher], cwd=ROOT, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -122,6 +126,12 @@ def test_two_ranks_equal_one_process_and_one_gather_per_unit(tmp_path, fixture_d
             hist2 = [json.loads(line) for line in f]
         assert [round(r["loss"], 5) for r in hist] == [round(r["loss"], 5) for r in hist2]
         assert [r["on_policy"] for r in hist] == [r["on_policy"] for r in hist2]
+        # the resume state of the 2-rank run: each rank's DCP shard and RNG file (distill.checkpoint)
+        ckpt = os.path.join(out2, run2, "step_3")
+        with open(os.path.join(ckpt, "checkpoint.json")) as f:
+            assert json.load(f)["world_size"] == 2
+        assert {"rng_0.pt", "rng_1.pt", "scheduler.pt", "dcp"} <= set(os.listdir(os.path.join(ckpt, "resume")))
+        assert {".metadata", "__0_0.distcp", "__1_0.distcp"} <= set(os.listdir(os.path.join(ckpt, "resume", "dcp")))
     with open(os.path.join(out2, "d2.json")) as f:
         d2 = json.load(f)
     (short, units), (long, _) = d2["4"], d2["16"]

@@ -167,15 +167,24 @@ class _Payload:
         return (open, (self.path, "w"))  # would create a file when unpickled
 
 
-def test_a_resume_state_that_is_not_plain_data_is_refused(tmp_path, fixture_data_dir):
+@pytest.mark.parametrize("target", ["resume/scheduler.pt", "resume/rng_0.pt", "trainer_state.pt"])
+def test_a_resume_state_that_is_not_plain_data_is_refused(tmp_path, fixture_data_dir, target):
+    """Each pickled file of a resume state: the rank-0 scheduler, a rank's RNG, and the old layout's
+    trainer_state.pt (a checkpoint without checkpoint.json and resume/)."""
     from distill.trainer import train
 
     out = str(tmp_path / "run")
     train(_sft(out, fixture_data_dir, steps=1))
+    ckpt = os.path.join(out, "step_1")
+    if target == "trainer_state.pt":  # the old layout
+        os.remove(os.path.join(ckpt, "checkpoint.json"))
+        shutil.rmtree(os.path.join(ckpt, "resume"))
     marker = tmp_path / "pwned"
-    with open(os.path.join(out, "step_1", "trainer_state.pt"), "wb") as f:
-        pickle.dump({"step": 1, "optimizer": _Payload(str(marker)), "scheduler": {}, "rng": {}}, f, protocol=2)
-    with pytest.raises(ValueError, match=r"trainer_state.pt: refused to load: it holds objects other than tensors"):
+    with open(os.path.join(ckpt, target), "wb") as f:
+        pickle.dump({"step": 1, "optimizer": _Payload(str(marker)), "scheduler": _Payload(str(marker)), "rng": {},
+                     "torch": _Payload(str(marker))}, f, protocol=2)
+    with pytest.raises(ValueError, match=rf"{os.path.basename(target)}: refused to load: it holds objects other "
+                                         r"than tensors"):
         train(_sft(out, fixture_data_dir, steps=1), resume=out)
     assert not marker.exists()
 
@@ -224,20 +233,64 @@ def test_a_full_disk_while_writing_a_checkpoint_names_it_and_keeps_the_old_one(t
     assert sorted(os.listdir(tmp_path)) == ["step_1"]  # no temporary left behind
 
 
-def test_checkpoints_follow_the_umask(tmp_path, sft_run_result):
-    from distill.checkpoint import save_checkpoint
+@pytest.mark.parametrize("where", ["weights", "resume state"])
+def test_a_full_disk_while_writing_a_training_checkpoint_names_it_and_keeps_the_old_one(tmp_path, monkeypatch,
+                                                                                       sft_run_result, where):
+    """save_training_checkpoint (one process): a full disk in the safetensors or in the DCP shards."""
+    import torch.distributed.checkpoint as dcp
+
+    from distill.checkpoint import save_training_checkpoint
+    from distill.distributed import Dist
     from distill.presets import tiny
 
     model, tok = _model_and_tokenizer(sft_run_result.out)
+    optim = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    sched = torch.optim.lr_scheduler.LambdaLR(optim, lambda s: 1.0)
+    dest = tmp_path / "step_1"
+
+    def save():
+        save_training_checkpoint([dest], model=model, optim=optim, sched=sched, d=Dist(), model_config=model.config,
+                                 tokenizer=tok, run_config=tiny(), step=1, epoch=0.25)
+    save()
+    before = {str(p.relative_to(dest)): p.read_bytes() for p in dest.rglob("*") if p.is_file()}
+    assert "resume/dcp/.metadata" in before and "model.safetensors" in before
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+    if where == "weights":
+        monkeypatch.setattr("distill.checkpoint_io.save_file", full)
+    else:
+        monkeypatch.setattr(dcp, "save", full)
+    with pytest.raises(OSError, match=r"no space left on the device while writing .*step_1; nothing there was "
+                                      r"replaced"):
+        save()
+    assert {str(p.relative_to(dest)): p.read_bytes() for p in dest.rglob("*") if p.is_file()} == before
+    assert sorted(os.listdir(tmp_path)) == ["step_1"]  # no temporary left behind
+
+
+def test_checkpoints_follow_the_umask(tmp_path, sft_run_result):
+    from distill.checkpoint import save_checkpoint, save_training_checkpoint
+    from distill.distributed import Dist
+    from distill.presets import tiny
+
+    model, tok = _model_and_tokenizer(sft_run_result.out)
+    optim = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    sched = torch.optim.lr_scheduler.LambdaLR(optim, lambda s: 1.0)
     old = os.umask(0o022)
     try:
         save_checkpoint(tmp_path / "c", model_state=model.state_dict(), model_config=model.config, tokenizer=tok,
                         run_config=tiny())
+        save_training_checkpoint([tmp_path / "t", tmp_path / "u"], model=model, optim=optim, sched=sched, d=Dist(),
+                                 model_config=model.config, tokenizer=tok, run_config=tiny(), step=1, epoch=1.0)
     finally:
         os.umask(old)
-    assert (os.stat(tmp_path / "c").st_mode & 0o777) == 0o755
-    for name in os.listdir(tmp_path / "c"):
-        assert (os.stat(tmp_path / "c" / name).st_mode & 0o777) == 0o644, name
+    for top in ("c", "t", "u"):  # u: hard links to t
+        assert (os.stat(tmp_path / top).st_mode & 0o777) == 0o755
+        for root, dirs, files in os.walk(tmp_path / top):
+            for name in dirs:
+                assert (os.stat(os.path.join(root, name)).st_mode & 0o777) == 0o755, name
+            for name in files:
+                assert (os.stat(os.path.join(root, name)).st_mode & 0o777) == 0o644, name
 
 
 # ---- data that cannot be trained on ---------------------------------------------------------------
@@ -313,17 +366,29 @@ def worker(out, data, fault):
 
 
 def _worker(out, data, fault="-"):
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    # the checkout first on the path: the worker script runs from tests/, and an installed copy may be elsewhere
+    env = {**os.environ, "OMP_NUM_THREADS": "1",
+           "PYTHONPATH": os.pathsep.join([ROOT] + [p for p in [os.environ.get("PYTHONPATH")] if p])}
     return subprocess.run([sys.executable, os.path.abspath(__file__), "--worker", out, data, fault], cwd=ROOT,
                           env=env, capture_output=True, text=True, timeout=300)
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("fault", ["step_3:weights", "step_3:state"])
-def test_killed_inside_a_checkpoint_write_then_resumed_is_bit_identical(tmp_path, fault, fixture_data_dir):
-    data = fixture_data_dir
-    plain = _worker(str(tmp_path / "plain"), data)
+@pytest.fixture(scope="module")
+def plain_fault_run(tmp_path_factory, fixture_data_dir):
+    """The uninterrupted run of the fault test (once for all its fault points)."""
+    out = str(tmp_path_factory.mktemp("plain_fault_run") / "plain")
+    plain = _worker(out, fixture_data_dir)
     assert plain.returncode == 0, plain.stderr[-3000:]
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("fault", ["step_3:resume", "step_3:weights", "step_3:state"])
+def test_killed_inside_a_checkpoint_write_then_resumed_is_bit_identical(tmp_path, fault, fixture_data_dir,
+                                                                         plain_fault_run):
+    """Killed after the resume state (DCP shards, RNG) was written, after the weights, after every
+    file: the temporary is left, no step_3; the resumed run is the uninterrupted one bit for bit."""
+    data = fixture_data_dir
     killed = _worker(str(tmp_path / "killed"), data, fault)
     assert killed.returncode == 137, killed.stderr[-3000:]
     leftovers = [n for n in os.listdir(tmp_path / "killed") if n.startswith(".step_3.tmp-")]
@@ -331,7 +396,7 @@ def test_killed_inside_a_checkpoint_write_then_resumed_is_bit_identical(tmp_path
     resumed = _worker(str(tmp_path / "killed"), data)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert "left over from an interrupted write" in resumed.stdout
-    a = load_file(str(tmp_path / "plain" / "step_4" / "model.safetensors"))
+    a = load_file(os.path.join(plain_fault_run, "step_4", "model.safetensors"))
     b = load_file(str(tmp_path / "killed" / "step_4" / "model.safetensors"))
     assert all(torch.equal(a[k], b[k]) for k in a)
     lines = (tmp_path / "killed" / "metrics.jsonl").read_text().splitlines()
