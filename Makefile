@@ -2,6 +2,9 @@
 PYTHON ?= python
 # The CPU build of torch lies on the local disk; a bare `pip install torch` would pull a CUDA build.
 TORCH_SPEC ?= torch==2.13.0
+# Two OpenMP threads that sleep when idle: with OpenMP's default spin-wait a step shares the cores badly with
+# any other process (a 0.7 s GKD step took 13 s; BENCHMARKS.md, "Threads").
+OMP_ENV ?= OMP_NUM_THREADS=2 OMP_WAIT_POLICY=PASSIVE
 
 .PHONY: install test lint mini smoke bench gpu-check
 
@@ -10,17 +13,17 @@ install:
 	$(PYTHON) -m pip install -q -e '.[test,plot]'
 
 test: install
-	OMP_NUM_THREADS=2 $(PYTHON) -m pytest -q tests
+	$(OMP_ENV) $(PYTHON) -m pytest -q tests
 
 lint:
 	$(PYTHON) -m pip install -q ruff==0.17.7
 	$(PYTHON) -m ruff check .
 
 mini: install
-	OMP_NUM_THREADS=2 $(PYTHON) -m distill.pipeline --recipe mini --out runs/mini
+	$(OMP_ENV) $(PYTHON) -m distill.pipeline --recipe mini --out runs/mini --workers 2
 
 smoke: install
-	OMP_NUM_THREADS=2 $(PYTHON) -m distill.pipeline --recipe smoke --out runs/smoke
+	$(OMP_ENV) $(PYTHON) -m distill.pipeline --recipe smoke --out runs/smoke
 
 # The GPU acceptance check (bench/gpu_check.py, ~5-8 min on one H100 / H200; on a CPU it runs its stand-ins).
 # TORCH_SPEC=torch keeps a CUDA build of torch that is already installed.

@@ -11,6 +11,11 @@ Figures (same process, same weights, same prompts: 8 ragged left-padded prompts 
   S5  time per token at 512 new / at 32 new (batch 8)                   <= 1.5
   S6  max |sampler logprob - teacher-forced logprob| (temperature 0.9)  <= 1e-4
   SR  tokens/s with per-row seeds / with one seed (B 8, 128 new, T 0.9)  ~1x (info)
+  S7  GPT-Driver-length prompts (B 8: one 250-token shared prefix, the system message's share, + 250-450
+      tokens of each row's own; 160 new, per-row seeds, T 0.9, and greedy): tokens/s with the shared prefix
+      (the default) / without (``share_prefix=False``), and with ``--baseline DIR`` (a source tree of an
+      older commit, e.g. ``git archive HEAD | tar -x -C DIR``) the same rollouts through that tree's
+      ``rollout`` and ``distill/model.py`` in this process, with whether its tokens are identical.
   BW  decode step time at context ~C and the achieved memory bandwidth
       (weight bytes + KV bytes read per step) / step time; on a GPU with a known peak, the
       utilisation (G1: >= 50% at batch 8 and 64, context ~1.3k).
@@ -32,6 +37,8 @@ from rollout import generate
 PRESETS = {
     "tiny": dict(vocab_size=8192, hidden_size=256, intermediate_size=768, num_hidden_layers=4,
                  num_attention_heads=4, num_key_value_heads=2, head_dim=64, tie_word_embeddings=True),
+    "tiny-student": dict(vocab_size=1024, hidden_size=64, intermediate_size=192, num_hidden_layers=3,
+                         num_attention_heads=2, num_key_value_heads=1, head_dim=32, tie_word_embeddings=True),
     "qwen3-1.7b-shape": dict(vocab_size=151936, hidden_size=2048, intermediate_size=6144, num_hidden_layers=28,
                              num_attention_heads=16, num_key_value_heads=8, head_dim=128, tie_word_embeddings=True),
 }
@@ -52,6 +59,43 @@ def best_times(fns, device, repeats):
             sync(device)
             best[k] = min(best[k], time.perf_counter() - t0)
     return best
+
+
+def load_baseline(root):
+    """``(generate, CausalLM)`` of another source tree's ``rollout`` package and ``distill/model.py``,
+    imported under other names (``baseline_rollout``, ``baseline_model``) next to this tree's."""
+    import glob
+    import os
+    import sys
+    import types
+
+    pkg = types.ModuleType("baseline_rollout")
+    pkg.__path__ = []
+    sys.modules["baseline_rollout"] = pkg
+    for name in ("kv_cache", "sampling", "sampler", "__init__"):
+        path = os.path.join(root, "rollout", f"{name}.py")
+        if not os.path.exists(path):
+            continue
+        src = open(path).read().replace("from rollout.", "from baseline_rollout.")
+        mod = pkg if name == "__init__" else types.ModuleType(f"baseline_rollout.{name}")
+        mod.__file__ = path
+        sys.modules[mod.__name__] = mod
+        exec(compile(src, path, "exec"), mod.__dict__)
+        if name != "__init__":
+            setattr(pkg, name, mod)
+    assert glob.glob(os.path.join(root, "distill", "model.py")), f"{root}: no distill/model.py"
+    model_mod = types.ModuleType("baseline_model")
+    sys.modules["baseline_model"] = model_mod
+    path = os.path.join(root, "distill", "model.py")
+    exec(compile(open(path).read(), path, "exec"), model_mod.__dict__)
+    return pkg.generate, model_mod.CausalLM
+
+
+def gpt_driver_prompts(n, vocab, seed, shared=250, lo=250, hi=450):
+    g = torch.Generator().manual_seed(seed)
+    prefix = torch.randint(1, vocab, (shared,), generator=g).tolist()
+    lens = torch.randint(lo, hi + 1, (n,), generator=g).tolist()
+    return [prefix + torch.randint(1, vocab, (k,), generator=g).tolist() for k in lens]
 
 
 def best_time(fn, device, repeats):
@@ -109,6 +153,8 @@ def main():
     ap.add_argument("--bw-new", type=int, default=32)
     ap.add_argument("--peak-gbps", type=float, default=None, help="peak memory bandwidth for utilisation")
     ap.add_argument("--skip-hf", action="store_true")
+    ap.add_argument("--baseline", default=None, help="S7: an older source tree to time side by side")
+    ap.add_argument("--only-s7", action="store_true", help="run S7 alone")
     args = ap.parse_args()
 
     device = torch.device(args.device)
@@ -127,6 +173,42 @@ def main():
     rows, res = [], {"bench": "sampler", "device": torch.cuda.get_device_name(device) if device.type == "cuda"
                      else "cpu", "preset": args.preset, "dtype": args.dtype, "cuda_graph": graph,
                      "threads": torch.get_num_threads()}
+
+    # ---- S7: GPT-Driver-length prompts with a shared prefix (and an older tree side by side) ------
+    gd = gpt_driver_prompts(8, vocab, seed=7)
+    s7 = {}
+    if args.baseline:
+        base_generate, base_cls = load_baseline(args.baseline)
+        with torch.device(device):
+            base_model = base_cls(cfg, seed=0)
+        base_model = base_model.to(dtype).eval()
+        base_model.load_state_dict(model.state_dict())
+    for mode, kw in (("sampled", dict(temperature=0.9, seed=list(range(8)))), ("greedy", dict(temperature=0))):
+        fns7 = {"shared": lambda kw=kw: generate(model, gd, max_new_tokens=160, cuda_graph=graph, **kw),
+                "unshared": lambda kw=kw: generate(model, gd, max_new_tokens=160, cuda_graph=graph, share_prefix=False,
+                                                   **kw)}
+        if args.baseline:
+            fns7["baseline"] = lambda kw=kw: base_generate(base_model, gd, max_new_tokens=160, **kw)
+        t = best_times(fns7, device, args.repeats)
+        outs = {k: f() for k, f in fns7.items()}
+        for k in fns7:
+            res[f"S7_{mode}_{k}_tok_s"] = 8 * 160 / t[k]
+        res[f"S7_{mode}_shared_vs_unshared"] = t["unshared"] / t["shared"]
+        res[f"S7_{mode}_identical_unshared"] = bool(torch.equal(outs["shared"].tokens, outs["unshared"].tokens))
+        line = f"{t['unshared'] / t['shared']:.2f}x (tokens identical: {res[f'S7_{mode}_identical_unshared']})"
+        if args.baseline:
+            res[f"S7_{mode}_vs_baseline"] = t["baseline"] / t["shared"]
+            res[f"S7_{mode}_identical_baseline"] = bool(torch.equal(outs["shared"].tokens, outs["baseline"].tokens))
+            s7[mode] = (f"{res[f'S7_{mode}_vs_baseline']:.2f}x (identical: {res[f'S7_{mode}_identical_baseline']}); "
+                        f"vs no sharing {line}")
+        else:
+            s7[mode] = f"vs no sharing {line}"
+        rows.append((f"S7 {mode} B8 GPT-Driver-length, ours / baseline", s7[mode], ">= 2x"))
+    if args.only_s7:
+        print_figures(f"sampler benchmark (S7): {res['device']}, preset {args.preset}, threads {res['threads']}",
+                      rows, 60)
+        print(json.dumps({k: (round(v, 6) if isinstance(v, float) else v) for k, v in res.items()}))
+        return
 
     # ---- S1 / S2 / S3: vs HF generate, batch scaling (all timed interleaved) --------------------
     fns = {"ours8": lambda: ours(prompts8, 128), "ours1": lambda: ours(prompts8[-1:], 128)}

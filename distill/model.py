@@ -33,9 +33,17 @@ Deliberate deviations from HF:
   3. Decoding speed-ups, same math: a one-token GQA step folds each KV head's query group into the
      query axis (no K/V repeat); on CPU the cached path multiplies by transposed weight copies
      kept in the rollout cache's ``scratch`` (one rollout's lifetime), as MKL's skinny x @ W^T is
-     ~1.7x slower.
+     ~1.7x slower. In fp32 inference on the CPU the cached forward is fused further
+     (``Attention._forward_cached_cpu``; bit-identical floats, tests/test_rollout.py): one matmul
+     for q, k, v and one for gate and up (concatenated transposed weights: the same columns),
+     q and k normalised and rotated as one block of heads, and the mask in SDPA's additive form
+     built once per forward (``KVCache.sdpa_mask``; a shared-prefix block runs ``is_causal``).
   4. fp32 RMSNorm uses the fused F.rms_norm; other dtypes normalise in fp32 and cast back before
      the weight, as HF does.
+  5. The prefill's SDPA (padding mask, GQA): on a GPU the K/V heads are expanded for it (flash
+     and memory-efficient kernels reject a mask with unequal head counts, which left the math
+     kernel); on the CPU the flash kernel already takes that combination, bit-identical to
+     expanded heads and no faster with them (BENCHMARKS.md, E2), so it is left as is.
 Checkpoint reading/writing (HF directory layout, safetensors) lives in ``distill/checkpoint_io.py``,
 the config type in ``distill/qwen3_config.py`` (re-exported here); imports point
 ``model`` -> ``checkpoint_io`` -> ``qwen3_config``, never back.
@@ -90,6 +98,16 @@ def _decode_linear(lin: nn.Linear, x: torch.Tensor, scratch: dict | None) -> tor
     return y if lin.bias is None else y + lin.bias
 
 
+FUSED_CPU_DECODE = True  # the fused fp32 CPU cached path (tests switch it off to compare with the plain one)
+
+
+def _fast_cached(x: torch.Tensor, scratch: dict | None, cache=None) -> bool:
+    """Whether a cached forward takes the fused CPU path: fp32 on the CPU, no autograd, a rollout
+    cache in dynamic mode (its scratch holds the fused weights for one rollout)."""
+    return (FUSED_CPU_DECODE and scratch is not None and x.device.type == "cpu" and x.dtype == torch.float32
+            and not torch.is_grad_enabled() and not getattr(cache, "static", False))
+
+
 class Attention(nn.Module):
     """Grouped-query self-attention with per-head q/k RMSNorm and RoPE."""
 
@@ -108,6 +126,8 @@ class Attention(nn.Module):
     def forward(self, x, cos, sin, mask, cache=None):
         B, T, _ = x.shape
         scratch = getattr(cache, "scratch", None)
+        if _fast_cached(x, scratch, cache):
+            return self._forward_cached_cpu(x, cos, sin, cache, scratch)
         q, k, v = (_decode_linear(self.q_proj, x, scratch), _decode_linear(self.k_proj, x, scratch),
                    _decode_linear(self.v_proj, x, scratch))
         q = self.q_norm(q.view(B, T, self.n_heads, self.head_dim)).transpose(1, 2)  # (B, Hq, T, D)
@@ -117,18 +137,59 @@ class Attention(nn.Module):
         k = k * cos + _rotate_half(k) * sin
         if cache is not None:
             k, v, mask = cache.update(self.layer_idx, k, v)  # (B, Hkv, S, D), mask (B, 1, T, S)
+        return _decode_linear(self.o_proj, self._attend(q, k, v, mask, mask is None, T), scratch)
+
+    def _attend(self, q, k, v, mask, is_causal: bool, T: int) -> torch.Tensor:
+        """SDPA of q (B, Hq, T, D) over k, v (B, Hkv, S, D) -> (B, T, Hq * D)."""
+        B = q.shape[0]
         gqa = self.n_heads != self.n_kv
         if T == 1 and gqa and mask is not None:
             # Decoding: fold each KV head's query group into the query-length axis, so K/V are
             # read once per KV head with no repeat (query head h uses KV head h // group).
             qg = q.reshape(B, self.n_kv, self.n_heads // self.n_kv, self.head_dim)  # (B, Hkv, G, D)
             y = F.scaled_dot_product_attention(qg, k, v, attn_mask=mask)  # (B, Hkv, G, D)
-            y = y.reshape(B, 1, self.n_heads * self.head_dim)
-        else:
-            y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=mask is None,
-                                               enable_gqa=gqa)  # (B, Hq, T, D)
-            y = y.transpose(1, 2).reshape(B, T, self.n_heads * self.head_dim)
-        return _decode_linear(self.o_proj, y, scratch)
+            return y.reshape(B, 1, self.n_heads * self.head_dim)
+        if gqa and mask is not None and q.device.type != "cpu":
+            # A padding mask with unequal head counts: flash rejects it and the memory-efficient
+            # kernel rejects GQA, which leaves the math kernel; equal heads let the fused kernels
+            # run. On the CPU the flash kernel takes GQA with a mask as it is (bit-identical to
+            # expanded heads, and no faster expanded: BENCHMARKS.md, E2).
+            group = self.n_heads // self.n_kv
+            k, v = k.repeat_interleave(group, dim=1), v.repeat_interleave(group, dim=1)  # (B, Hq, S, D)
+            gqa = False
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=is_causal, enable_gqa=gqa)
+        return y.transpose(1, 2).reshape(B, T, self.n_heads * self.head_dim)  # (B, T, Hq * D)
+
+    def _forward_cached_cpu(self, x, cos, sin, cache, scratch: dict) -> torch.Tensor:
+        """The cached forward on a fp32 CPU model in inference: the same math and the same float
+        results as the module path (fused matmuls give bit-identical columns; tests/test_rollout.py),
+        in fewer kernels: one matmul for q, k and v against a transposed concatenated weight, q
+        and k normalised and rotated as one block of heads, and the mask in SDPA's own additive
+        form, built once per forward for every layer (``KVCache.sdpa_mask``)."""
+        B, T, _ = x.shape
+        Hq, Hkv, D = self.n_heads, self.n_kv, self.head_dim
+        w = scratch.get(self)
+        if w is None:
+            qkv_w = torch.cat([self.q_proj.weight, self.k_proj.weight, self.v_proj.weight]).detach()
+            qkv_b = (None if self.q_proj.bias is None else
+                     torch.cat([self.q_proj.bias, self.k_proj.bias, self.v_proj.bias]).detach())
+            norm_w = torch.cat([self.q_norm.weight.detach().expand(Hq, D),
+                                self.k_norm.weight.detach().expand(Hkv, D)])  # (Hq + Hkv, D)
+            w = scratch[self] = (qkv_w.t().contiguous(), qkv_b, norm_w, self.q_norm.eps)
+        qkv_t, qkv_b, norm_w, eps = w
+        qkv = x @ qkv_t  # (B, T, (Hq + 2 Hkv) D)
+        if qkv_b is not None:
+            qkv = qkv + qkv_b
+        qkv = qkv.view(B, T, Hq + 2 * Hkv, D)
+        qk = F.rms_norm(qkv[:, :, :Hq + Hkv], (D,), None, eps) * norm_w  # (B, T, Hq + Hkv, D)
+        cos, sin = cos.transpose(1, 2), sin.transpose(1, 2)  # (B, T, 1, D)
+        qk = qk * cos + _rotate_half(qk) * sin
+        q = qk[:, :, :Hq].transpose(1, 2)  # (B, Hq, T, D)
+        k = qk[:, :, Hq:].transpose(1, 2)  # (B, Hkv, T, D)
+        v = qkv[:, :, Hq + Hkv:].transpose(1, 2)  # (B, Hkv, T, D)
+        k, v, mask = cache.update(self.layer_idx, k, v)  # (B, Hkv, S, D)
+        mask, is_causal = cache.sdpa_mask(q.dtype) if hasattr(cache, "sdpa_mask") else (mask, False)
+        return _decode_linear(self.o_proj, self._attend(q, k, v, mask, is_causal, T), scratch)
 
 
 class MLP(nn.Module):
@@ -139,6 +200,12 @@ class MLP(nn.Module):
         self.down_proj = nn.Linear(cfg.intermediate_size, cfg.hidden_size, bias=False)
 
     def forward(self, x: torch.Tensor, scratch: dict | None = None) -> torch.Tensor:
+        if _fast_cached(x, scratch):
+            w = scratch.get(self)
+            if w is None:  # gate and up as one transposed (H, 2 I) weight: one matmul, bit-identical columns
+                w = scratch[self] = torch.cat([self.gate_proj.weight, self.up_proj.weight]).detach().t().contiguous()
+            gate, up = (x @ w).chunk(2, dim=-1)
+            return _decode_linear(self.down_proj, F.silu(gate) * up, scratch)
         h = F.silu(_decode_linear(self.gate_proj, x, scratch)) * _decode_linear(self.up_proj, x, scratch)
         return _decode_linear(self.down_proj, h, scratch)
 

@@ -20,6 +20,12 @@ Two modes:
 
 Mask rule: query i (at slot start+i) may attend key slot j iff j <= start+i and key_valid[b, j];
 additionally a query always sees its own slot, so a pure-padding query gets finite output, not NaN.
+
+A shared block (``open_shared(t)``, on an empty cache): slots [0, t) hold the same tokens in every
+row (a common prompt prefix); its forward runs at batch 1 and ``update`` broadcasts its K/V into
+every row. ``sdpa_mask(dtype)`` gives the open block's mask as SDPA takes it fastest: ``is_causal``
+for a block that starts the cache without padding, else the additive float mask, built once per
+``open`` (a decode step's is a view of a per-slot row, no allocation).
 """
 from __future__ import annotations
 
@@ -48,6 +54,11 @@ class KVCache:
         self._mask: torch.Tensor | None = None
         self._slot: torch.Tensor | None = None
         self._ones = torch.ones(batch_size, 1, dtype=torch.bool, device=device)
+        self._shared = False  # the open slots hold one token sequence for every row (``open_shared``)
+        self._causal = False  # the open block is plain causal attention over itself (no pad, from slot 0)
+        self._bias: torch.Tensor | None = None  # the open block's additive mask (``sdpa_mask``), memoised
+        self._bias_keys: torch.Tensor | None = None  # (B, S) 0 / -inf per key slot, kept in step with key_valid
+        self._ones_open = False  # the open block is one real token per row (``open_decode``)
         # Per-rollout workspace for the model (e.g. re-laid-out weights); weights cannot change
         # while one cache is in use, so anything derived from them may be kept here.
         self.scratch: dict = {}
@@ -77,6 +88,13 @@ class KVCache:
         if end > self.max_len:
             raise ValueError(f"KVCache overflow: {end} slots needed, {self.max_len} allocated")
         self.key_valid[:, start:end] = valid
+        if self._bias_keys is not None:
+            if valid is self._ones:
+                self._bias_keys[:, start:end] = 0.0
+            else:
+                self._bias_keys[:, start:end] = torch.where(valid, 0.0, float("-inf"))
+        self._shared, self._bias, self._ones_open = False, None, t == 1 and valid is self._ones
+        self._causal = start == 0 and bool(valid.all())
         keys = self.key_valid[:, :end]  # (B, S')
         if t == 1 and valid is self._ones:
             mask = keys[:, None, :]  # (B, 1, S'): the new slot is valid, no self-slot fix-up needed
@@ -101,9 +119,46 @@ class KVCache:
         start, end = self._start, self.length
         if k.shape[2] != end - start:
             raise ValueError(f"KVCache.update: got {k.shape[2]} tokens, open() reserved {end - start}")
-        self.k[layer_idx, :, :, start:end] = k
+        self.k[layer_idx, :, :, start:end] = k  # a shared block: (1, ...) broadcast to every row
         self.v[layer_idx, :, :, start:end] = v
-        return self.k[layer_idx, :, :, :end], self.v[layer_idx, :, :, :end], self._mask
+        rows = 1 if self._shared else self.k.shape[1]
+        return self.k[layer_idx, :rows, :, :end], self.v[layer_idx, :rows, :, :end], self._mask
+
+    def open_shared(self, t: int) -> None:
+        """Reserve the first t slots for a token block that every row shares (a common prompt
+        prefix): the forward runs at batch 1, ``update`` takes k, v (1, Hkv, t, D), writes them
+        into every row and returns row 0's keys, values and the causal mask (1, 1, t, t). Only on
+        an empty cache (slot 0 on), so that every row's keys are the same."""
+        if self.static:
+            raise RuntimeError("KVCache.open_shared: the cache is in static (CUDA-graph) mode")
+        if self.length != 0:
+            raise RuntimeError(f"KVCache.open_shared: the cache holds {self.length} slots; a shared block starts it")
+        self.open(torch.ones(1, t, dtype=torch.bool, device=self.key_valid.device).expand(self.k.shape[1], t))
+        self._shared = True
+        self._mask = self._mask[:1]  # (1, 1, t, t): causal
+
+    def sdpa_mask(self, dtype: torch.dtype) -> tuple[torch.Tensor | None, bool]:
+        """The open block's mask in the form SDPA runs fastest, equal to ``update``'s bool mask:
+        (None, True) when it is plain causal attention over the block itself (slot 0 on, no pad:
+        ``is_causal``), else (the additive mask, False): 0 where the bool mask is True, -inf
+        elsewhere, in ``dtype`` (what SDPA turns a bool mask into, once per layer), built once per
+        ``open``. A decode step's is a view of a (B, S) per-slot row kept in step with
+        ``key_valid``: no allocation per token. Static (CUDA-graph) mode: the bool mask."""
+        if self.static:
+            return self._mask, False
+        if self._causal:
+            return None, True
+        if self._bias is None or self._bias.dtype != dtype:
+            if self._ones_open:
+                if self._bias_keys is None or self._bias_keys.dtype != dtype:
+                    self._bias_keys = torch.zeros(self.key_valid.shape, dtype=dtype,
+                                                  device=self.key_valid.device).masked_fill_(~self.key_valid,
+                                                                                             float("-inf"))
+                self._bias = self._bias_keys[:, None, None, :self.length]  # (B, 1, 1, S')
+            else:
+                m = self._mask  # (B, 1, t, S')
+                self._bias = torch.zeros(m.shape, dtype=dtype, device=m.device).masked_fill_(~m, float("-inf"))
+        return self._bias, False
 
     def reset(self) -> None:
         """Empty the cache (no valid key, length 0, dynamic mode, K/V zeroed, scratch cleared) in
@@ -114,6 +169,8 @@ class KVCache:
         self.v.zero_()
         self.key_valid.zero_()
         self.length, self._start, self.static, self._mask = 0, 0, False, None
+        self._shared = self._causal = self._ones_open = False
+        self._bias = self._bias_keys = None
         self.scratch.clear()
 
     # ---- static mode (one decode token per step, fixed shapes) ---------------------------------

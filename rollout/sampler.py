@@ -8,6 +8,17 @@ Algorithm (docs/method.md, "Sampling"):
   1. Left-pad the prompts to P; positions are cumsum(prompt_mask) - 1 per row, so a row's first
      real token has position 0 whatever its padding.
   2. Prefill: one cached forward over the (B, P) prompt block; logits of the last column only.
+     With ``share_prefix`` (the default) and Lp = ``shared_prefix_length(prompts)`` > 0 (the tokens
+     every prompt starts with, e.g. GPT-Driver's system message, capped one short of the shortest
+     prompt, at least 16), the cache is laid out as [shared prefix | left-padded suffixes | decode]:
+     the prefix is one forward at batch 1 (``KVCache.open_shared``: its K/V written into slots
+     [0, Lp) of every row, plain causal attention), then the rows' own suffixes one (B, Ps) block
+     at positions Lp + cumsum - 1 that attends over prefix and suffix slots with the padding mask.
+     Positions and the keys each real token sees are the same as in the plain layout (pad slots in
+     between are masked), so the tokens are the same; the floats differ by reduction order only
+     (batch-1 prefix matmuls, other flash-kernel blocks: log-probs within ~1e-6, tests/test_rollout.py).
+     ``Rollout.tokens`` keeps the plain left-padded layout. The saving is (B - 1) Lp tokens of
+     prefill and a causal block without a mask.
   3. Decode: sample in fp32 (``rollout.sampling``), force finished rows to ``pad_token_id`` with
      log-prob 0, record, then one cached forward of the (B, 1) new tokens at per-row positions.
      A row finishes at its first token in ``eos_token_ids``; that EOS is part of the completion
@@ -24,7 +35,10 @@ The forward contract a model must satisfy ("any model" works if it has these):
     its post-RoPE k, v (B, Hkv, t, D) and attends q (B, Hq, t, D) over keys/values (B, Hkv, S', D)
     with the bool mask (B, 1, t, S') (True = attend; pad keys and future slots are False). The
     model keeps no state between calls; per-rollout derived data may go in ``cache.scratch``
-    (a dict cleared with the cache, i.e. valid for one ``generate`` call). For ``cuda_graph=True`` the
+    (a dict cleared with the cache, i.e. valid for one ``generate`` call). A shared-prefix forward
+    (step 2) is a forward at batch 1: k, v (1, Hkv, t, D) and a (1, 1, t, t) mask. A model may
+    also ask ``cache.sdpa_mask(dtype)`` for the same mask in SDPA's fastest form (None +
+    ``is_causal``, or the additive float mask built once per forward). For ``cuda_graph=True`` the
     forward must also be capturable: no host synchronisation, and read the cache only through
     ``cache.update``.
     ``distill.model.CausalLM`` implements this (``forward_cached`` goes through ``model(...)``).
@@ -78,13 +92,18 @@ Deliberate choices:
      alone run's up to the logits' floating-point batch invariance (``test_batch_invariance``).
      Every row draws once at every step, finished or not: a row's draws before its EOS are
      those of the alone run, and draws after it only feed forced pads. The forward stays batched;
-     only the noise draw is per row (B small generator calls per step). An int ``seed`` keeps one
-     generator for the whole batch.
+     only the noise draw is per row. An int ``seed`` keeps one generator for the whole batch.
+     With ``seed`` given (the generators are this call's own) and CPU generators, the noise is
+     drawn K steps at a time (``rollout.sampling.NoiseBlocks``: B generator calls per K steps, not
+     per step); a CPU generator fills a (K, V) block serially, bit-identical to K (V,) draws, so
+     the tokens are those of drawing every step. Generators passed in (``generator=``) keep
+     per-step draws: a block would leave them advanced past the rollout's last step.
 """
 from __future__ import annotations
 
 import dataclasses
 import operator
+import os
 import weakref
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -92,7 +111,7 @@ from collections.abc import Sequence
 import torch
 
 from rollout.kv_cache import KVCache
-from rollout.sampling import check_sampling_args, select_tokens
+from rollout.sampling import NoiseBlocks, check_sampling_args, select_tokens
 
 __all__ = ["Rollout", "generate", "GraphPool", "cache_bucket", "resolve_cuda_graph"]
 
@@ -201,7 +220,8 @@ def generate(model, prompts: Sequence[Sequence[int]], *, max_new_tokens: int, te
              seed: int | Sequence[int] | None = None,
              generator: torch.Generator | Sequence[torch.Generator] | None = None,
              device: torch.device | str | None = None, cuda_graph: bool | None = False,
-             stop_check_interval: int = 8, graph_pool: GraphPool | None = None) -> Rollout:
+             stop_check_interval: int = 8, graph_pool: GraphPool | None = None,
+             share_prefix: bool = True) -> Rollout:
     """Sample completions for ``prompts`` (list of token-id lists, any lengths) from ``model``.
 
     temperature 0 = greedy. ``seed``: an int seeds one private torch.Generator for the batch
@@ -224,45 +244,64 @@ def generate(model, prompts: Sequence[Sequence[int]], *, max_new_tokens: int, te
         raise ValueError(f"cuda_graph=True needs a CUDA device, got {device}")
     prompt_ids, prompt_valid = _left_pad(prompts, pad_token_id)  # (B, P)
     B, P = prompt_ids.shape
+    own_generators = seed is not None  # generators made here: nobody sees their state afterwards
     generator = _generators(seed, generator, B, device)
     M = max_new_tokens
+    Lp = shared_prefix_length(prompts) if share_prefix else 0  # the shared block (step 2 of the docstring)
+    if Lp:
+        suffix_ids, suffix_valid = _left_pad([p[Lp:] for p in prompts], pad_token_id)  # (B, Ps)
+        suffix_ids, suffix_valid = suffix_ids.to(device), suffix_valid.to(device)
+    slots = Lp + (suffix_ids.shape[1] if Lp else P) + M
     prompt_ids, prompt_valid = prompt_ids.to(device), prompt_valid.to(device)
     entry = None
-    if use_graph and M > 1:  # a pooled static cache (cache_bucket(P + M) slots) and its graph
+    if use_graph and M > 1:  # a pooled static cache (cache_bucket(slots) slots) and its graph
         pool = graph_pool if graph_pool is not None else GraphPool.for_model(model)
-        entry = pool.acquire(model, B, P + M, dtype=param.dtype, device=device)
+        entry = pool.acquire(model, B, slots, dtype=param.dtype, device=device)
         cache = entry.cache
     else:
         num_layers, num_kv, head_dim = model.kv_layout()
-        cache = KVCache(num_layers, B, P + M, num_kv, head_dim, dtype=param.dtype, device=device)
-    eos = torch.tensor(sorted(set(int(e) for e in eos_token_ids)), dtype=torch.long, device=device)
+        cache = KVCache(num_layers, B, slots, num_kv, head_dim, dtype=param.dtype, device=device)
 
     # ---- prefill --------------------------------------------------------------------------
-    positions = (prompt_valid.long().cumsum(-1) - 1).clamp(min=0)  # (B, P)
-    cache.open(prompt_valid)
-    logits = model.forward_cached(prompt_ids, positions, cache, last_only=True)[:, -1]  # (B, V)
+    if Lp:
+        cache.open_shared(Lp)  # the common prefix once, at batch 1, into every row's slots [0, Lp)
+        model.forward_cached(torch.as_tensor([list(prompts[0][:Lp])], dtype=torch.long, device=device),
+                             torch.arange(Lp, device=device)[None], cache, last_only=True)  # (1, Lp)
+        positions = Lp + (suffix_valid.long().cumsum(-1) - 1).clamp(min=0)  # (B, Ps)
+        cache.open(suffix_valid)
+        logits = model.forward_cached(suffix_ids, positions, cache, last_only=True)[:, -1]  # (B, V)
+    else:
+        positions = (prompt_valid.long().cumsum(-1) - 1).clamp(min=0)  # (B, P)
+        cache.open(prompt_valid)
+        logits = model.forward_cached(prompt_ids, positions, cache, last_only=True)[:, -1]  # (B, V)
     next_pos = positions[:, -1:] + 1  # (B, 1)
 
     step = None
     if entry is not None:
-        cache.make_static()  # the graph's write slot = P, in place
+        cache.make_static()  # the graph's write slot = the prompt block's end, in place
         step = entry.step
+    V = logits.shape[-1]
+    is_eos = torch.zeros(V, dtype=torch.bool, device=device)  # (V,) a lookup: one kernel per step
+    eos = [int(e) for e in eos_token_ids if 0 <= int(e) < V]
+    if eos:
+        is_eos[torch.tensor(eos, dtype=torch.long, device=device)] = True
+    noise = (NoiseBlocks(generator, B, V, M, device) if temperature != 0 and own_generators
+             and NoiseBlocks.supported(generator) else None)
     out = torch.full((B, M), pad_token_id, dtype=torch.long, device=device)  # (B, M)
     out_lp = torch.zeros(B, M, dtype=torch.float32, device=device)  # (B, M)
-    out_mask = torch.zeros(B, M, dtype=torch.bool, device=device)  # (B, M)
     done = torch.zeros(B, dtype=torch.bool, device=device)  # (B,)
-    pad = torch.full((B,), pad_token_id, dtype=torch.long, device=device)
+    done_at = torch.zeros(B, M, dtype=torch.bool, device=device)  # (B, M): done before step i
 
     # ---- decode ---------------------------------------------------------------------------
     for i in range(M):
-        tok, lp = select_tokens(logits, temperature=temperature, top_k=top_k, top_p=top_p, generator=generator)
-        active = ~done
-        tok = torch.where(active, tok, pad)
+        tok, lp = select_tokens(logits, temperature=temperature, top_k=top_k, top_p=top_p, generator=generator,
+                                log_noise=None if noise is None else noise.next())
+        done_at[:, i] = done
+        tok.masked_fill_(done, pad_token_id)
         out[:, i] = tok
-        out_lp[:, i] = lp.masked_fill(done, 0.0)
-        out_mask[:, i] = active
-        if eos.numel():
-            done = done | torch.isin(tok, eos)
+        out_lp[:, i] = lp
+        if eos:
+            done |= is_eos[tok]
         if i + 1 == M or ((i + 1) % stop_check_interval == 0 and bool(done.all())):
             break
         if step is not None:
@@ -273,6 +312,9 @@ def generate(model, prompts: Sequence[Sequence[int]], *, max_new_tokens: int, te
         next_pos = next_pos + 1
 
     # ---- assemble -------------------------------------------------------------------------
+    out_mask = ~done_at  # (B, M): a row's tokens up to and including its first EOS
+    out_mask[:, i + 1:] = False
+    out_lp.masked_fill_(~out_mask, 0.0)
     lengths = out_mask.sum(dim=1)  # (B,)
     G = int(lengths.max())
     tokens = torch.cat([prompt_ids, out[:, :G]], dim=1)  # (B, P + G)
@@ -284,6 +326,20 @@ def generate(model, prompts: Sequence[Sequence[int]], *, max_new_tokens: int, te
     completions = [out_cpu[b, : int(lengths_cpu[b])].tolist() for b in range(B)]
     return Rollout(tokens=tokens, prompt_mask=prompt_mask, completion_mask=completion_mask,
                    logprobs=logprobs, completions=completions, finished=done.clone())
+
+
+SHARED_PREFIX_MIN = 16  # tokens: a shorter common prefix is not worth its own forward
+
+
+def shared_prefix_length(prompts: Sequence[Sequence[int]], minimum: int = SHARED_PREFIX_MIN) -> int:
+    """Tokens that every prompt starts with, capped one short of the shortest prompt (every row
+    keeps a token of its own for the batched part of the prefill); 0 when fewer than ``minimum``
+    or a single prompt (nothing to share)."""
+    if len(prompts) < 2:
+        return 0
+    lists = [[int(t) for t in p] for p in prompts]
+    n = min(len(os.path.commonprefix(lists)), min(map(len, lists)) - 1)
+    return n if n >= minimum else 0
 
 
 class _GraphStep:

@@ -26,7 +26,7 @@ from collections.abc import Sequence
 
 import torch
 
-__all__ = ["sampling_logprobs", "select_tokens", "race_noise", "check_sampling_args"]
+__all__ = ["sampling_logprobs", "select_tokens", "race_noise", "check_sampling_args", "NoiseBlocks"]
 
 
 def check_sampling_args(temperature: float, top_k: int, top_p: float) -> None:
@@ -74,15 +74,59 @@ def race_noise(like: torch.Tensor, generator: torch.Generator | Sequence[torch.G
 
 
 def select_tokens(logits: torch.Tensor, *, temperature: float, top_k: int, top_p: float,
-                  generator: torch.Generator | Sequence[torch.Generator] | None = None):
+                  generator: torch.Generator | Sequence[torch.Generator] | None = None,
+                  log_noise: torch.Tensor | None = None):
     """Pick one token per row of ``logits`` (B, V). ``generator``: None (global RNG), one
     torch.Generator for the batch, or a sequence of B generators (row b draws from generator b
-    only). Returns (tokens (B,) long, logprobs (B,) fp32); see module docstring."""
+    only). ``log_noise`` (B, V): log E drawn beforehand (``NoiseBlocks``), used instead of drawing.
+    Returns (tokens (B,) long, logprobs (B,) fp32); see module docstring."""
     if temperature == 0:
         x = logits.float()
         tokens = x.max(dim=-1).indices  # (B,) first maximal index, like argmax (faster on CPU)
         logp = torch.log_softmax(x, dim=-1)  # (B, V)
     else:
         logp = sampling_logprobs(logits, temperature, top_k, top_p)  # (B, V)
-        tokens = (logp - race_noise(logp, generator).log()).argmax(dim=-1)  # (B,)
+        if log_noise is None:
+            log_noise = race_noise(logp, generator).log()
+        tokens = (logp - log_noise).argmax(dim=-1)  # (B,)
     return tokens, logp.gather(-1, tokens[:, None]).squeeze(-1)
+
+
+class NoiseBlocks:
+    """The race noise log E of ``steps`` sampling steps, drawn K steps at a time: row b's block
+    (K, V) in one ``exponential_`` call on its generator (one (K, B, V) call for one shared
+    generator), then clamped and logged at once. A CPU generator fills a tensor serially, so a
+    (K, V) draw is bit-identical to K successive (V,) draws: the tokens are those of drawing
+    every step (``race_noise``), with B generator calls per K steps instead of per step. Only for
+    generators the caller does not see again (``generate`` owns the ones it seeds): a block may
+    draw past the step where the rollout stops. ``K`` is capped so that a block holds about
+    ``max_elements`` floats."""
+
+    def __init__(self, generator, batch: int, vocab: int, steps: int, device, max_elements: int = 1 << 22) -> None:
+        self.generator, self.batch, self.vocab, self.device = generator, batch, vocab, device
+        self.k = max(1, min(steps, max_elements // max(1, batch * vocab)))
+        self.left = steps
+        self.block: torch.Tensor | None = None
+        self.i = self.k
+
+    @staticmethod
+    def supported(generator) -> bool:
+        gens = [generator] if isinstance(generator, torch.Generator) else list(generator or [])
+        return bool(gens) and all(g.device.type == "cpu" for g in gens)
+
+    def next(self) -> torch.Tensor:
+        """log E (B, V) for the next step."""
+        if self.i == self.k:
+            k = min(self.k, self.left)
+            if isinstance(self.generator, torch.Generator):  # (K, B, V) in draw order: step-major
+                e = torch.empty(k, self.batch, self.vocab, dtype=torch.float32, device=self.device)
+                e.exponential_(generator=self.generator)
+                e = e.transpose(0, 1)  # (B, K, V)
+            else:
+                e = torch.empty(self.batch, k, self.vocab, dtype=torch.float32, device=self.device)  # (B, K, V)
+                for row, g in zip(e, self.generator):
+                    row.exponential_(generator=g)  # (K, V) contiguous: K steps of this row's draws
+            self.block = e.clamp_min_(1e-30).log_()
+            self.i, self.left = 0, self.left - k
+        self.i += 1
+        return self.block[:, self.i - 1]  # (B, V)

@@ -598,3 +598,141 @@ def test_cuda_graph_pool_greedy_and_seeded_equal_eager_with_one_capture(dtype, m
     assert GraphPool.for_model(model).captures == 1
     assert a.completions == eager.completions
     assert b.completions == generate(model, prompts[::-1], max_new_tokens=40, temperature=0).completions
+
+
+# ---- the shared prompt prefix, the fused CPU path, the noise blocks (issue 16) --------------------
+def prefixed_prompts(n=6, prefix_len=40, lo=1, hi=30, seed=20, vocab=VOCAB):
+    """``n`` prompts = one common prefix + ragged suffixes (one of a single token)."""
+    g = torch.Generator().manual_seed(seed)
+    prefix = torch.randint(0, vocab, (prefix_len,), generator=g).tolist()
+    lens = torch.randint(lo, hi + 1, (n,), generator=g).tolist()
+    lens[0], lens[-1] = lo, hi
+    return [prefix + torch.randint(0, vocab, (k,), generator=g).tolist() for k in lens]
+
+
+def test_shared_prefix_length_rule():
+    from rollout.sampler import shared_prefix_length
+
+    p = list(range(50))
+    assert shared_prefix_length([p + [1, 2], p + [3]]) == 50
+    assert shared_prefix_length([p, p, p]) == 49  # every row keeps one token of its own
+    assert shared_prefix_length([p[:20] + [7] + p, p]) == 20
+    assert shared_prefix_length([p[:15] + [99], p]) == 0  # under SHARED_PREFIX_MIN: not worth a forward
+    assert shared_prefix_length([p[:15] + [99], p], minimum=4) == 15
+    assert shared_prefix_length([p]) == 0 and shared_prefix_length([[1] + p, p]) == 0
+    assert shared_prefix_length([torch.tensor(p + [1]), p + [2]]) == 50  # tensors of ids too
+
+
+@pytest.mark.parametrize("kv", [1, 2])
+def test_shared_prefix_greedy_and_seeded_equal_unshared(kv):
+    model = tiny_model(seed=21, kv=kv)
+    prompts = prefixed_prompts(seed=21)
+    for kw in (dict(temperature=0), dict(temperature=0.9, seed=[4, 8, 15, 16, 23, 42]),
+               dict(temperature=0.9, top_k=40, top_p=0.9, seed=7)):
+        kw.update(max_new_tokens=24, eos_token_ids=ROW_EOS)
+        shared = generate(model, prompts, **kw)
+        plain = generate(model, prompts, share_prefix=False, **kw)
+        assert torch.equal(shared.tokens, plain.tokens), kw
+        assert torch.equal(shared.completion_mask, plain.completion_mask)
+        assert torch.equal(shared.prompt_mask, plain.prompt_mask)
+        torch.testing.assert_close(shared.logprobs, plain.logprobs, atol=1e-5, rtol=0)
+    seeds = [4, 8, 15, 16, 23, 42]
+    kw = dict(max_new_tokens=24, temperature=0.9, eos_token_ids=ROW_EOS)
+    batch = generate(model, prompts, seed=seeds, **kw)
+    assert len({len(c) for c in batch.completions}) > 1  # rows stop at different steps
+    for b, p in enumerate(prompts):  # a row alone (nothing to share) samples the same tokens
+        assert batch.completions[b] == generate(model, [p], seed=seeds[b], **kw).completions[0], b
+    # teacher forcing over the returned (left-padded) layout reproduces the shared rollout's log-probs
+    r = generate(model, prompts, max_new_tokens=16, temperature=0.7, seed=seeds)
+    logits, targets, cmask = teacher_forced_logits(model, r)
+    ref = torch.log_softmax(logits.double() / 0.7, -1).gather(-1, targets[..., None])[..., 0].float()
+    torch.testing.assert_close(r.logprobs[:, 1:][cmask], ref[cmask], atol=1e-4, rtol=0)
+
+
+def test_shared_prefix_mixed_rows_and_fake_model():
+    model = tiny_model(seed=22)
+    prompts = prefixed_prompts(n=4, seed=22)
+    mixed = prompts + [ragged_prompts(n=1, lo=50, hi=50, seed=23)[0]]  # one row without the prefix: no sharing
+    a = generate(model, mixed, max_new_tokens=12, temperature=0)
+    b = generate(model, mixed, max_new_tokens=12, temperature=0, share_prefix=False)
+    assert torch.equal(a.tokens, b.tokens) and torch.equal(a.logprobs, b.logprobs)  # the same computation
+    # identical prompts: all but the last token shared
+    same = generate(model, [prompts[2]] * 3, max_new_tokens=10, temperature=0)
+    assert same.completions == [generate(model, [prompts[2]], max_new_tokens=10, temperature=0).completions[0]] * 3
+    # a model written against the plain contract (bool masks, cache.update only) works with a shared prefix
+    counter = CounterModel(16)
+    p = [1, 2, 3, 4, 5] * 4
+    r = generate(counter, [p + [6], p + [9, 10]], max_new_tokens=3, temperature=0)
+    assert r.completions == [[7, 8, 9], [11, 12, 13]]
+
+
+def test_kv_cache_shared_block_and_sdpa_mask():
+    cache = KVCache(1, 3, 10, 1, 2, dtype=torch.float32, device="cpu")
+    cache.open_shared(4)
+    assert cache._mask.shape == (1, 1, 4, 4) and cache.sdpa_mask(torch.float32) == (None, True)
+    k = torch.randn(1, 1, 4, 2)
+    keys, values, mask = cache.update(0, k, k)
+    assert keys.shape == (1, 1, 4, 2) and torch.equal(keys, k)
+    assert torch.equal(cache.k[0, :, :, :4], k.expand(3, 1, 4, 2)) and cache.key_valid[:, :4].all()
+    with pytest.raises(RuntimeError, match="shared block starts it"):
+        cache.open_shared(2)
+    valid = torch.tensor([[False, True], [True, True], [False, False]])
+    cache.open(valid)
+    bias, causal = cache.sdpa_mask(torch.float32)
+    assert not causal and torch.equal(bias == 0, cache._mask.expand_as(bias))
+    assert torch.isinf(bias[~cache._mask.expand_as(bias)]).all()
+    for _ in range(2):  # decode: a view of the per-slot row, in step with key_valid
+        cache.open_decode()
+        bias, _ = cache.sdpa_mask(torch.float32)
+        assert bias.shape == (3, 1, 1, cache.length)
+        assert torch.equal(bias[:, 0, 0] == 0, cache.key_valid[:, :cache.length])
+    cache.open(torch.tensor([[True], [False], [True]]))  # a pad query still sees its own slot
+    bias, _ = cache.sdpa_mask(torch.float32)
+    assert torch.equal(bias == 0, cache._mask) and bias[1, 0, 0, cache.length - 1] == 0
+    cache.reset()
+    assert cache._bias_keys is None and cache.length == 0
+
+
+def test_fused_cpu_path_is_bit_identical_to_the_module_path(monkeypatch):
+    """The fp32 CPU cached forward (fused q/k/v and gate/up matmuls, the additive mask) gives the
+    same floats as the plain module path (``distill.model.FUSED_CPU_DECODE`` off)."""
+    import distill.model
+
+    for tied, kv in ((True, 2), (False, 1), (True, 4)):
+        model = tiny_model(seed=24, tied=tied, kv=kv)
+        ids = torch.randint(0, VOCAB, (3, 20), generator=torch.Generator().manual_seed(24))
+        valid = torch.ones(3, 20, dtype=torch.bool)
+        valid[1, :5], valid[2, :11] = False, False
+        pos = (valid.long().cumsum(-1) - 1).clamp(min=0)
+        outs = []
+        for fused in (True, False):
+            cache = KVCache(*model.kv_layout()[:1], 3, 24, *model.kv_layout()[1:], dtype=torch.float32, device="cpu")
+            monkeypatch.setattr(distill.model, "FUSED_CPU_DECODE", fused)
+            with torch.inference_mode():
+                cache.open(valid)
+                steps = [model.forward_cached(ids, pos, cache)]
+                tok, p = ids[:, -1:], pos[:, -1:]
+                for _ in range(3):
+                    cache.open_decode()
+                    p = p + 1
+                    steps.append(model.forward_cached(tok, p, cache))
+                    tok = steps[-1][:, -1].argmax(-1, keepdim=True)
+            outs.append(steps)
+        for a, b in zip(*outs):
+            assert torch.equal(a[valid] if a.shape[1] == 20 else a, b[valid] if b.shape[1] == 20 else b)
+
+
+@pytest.mark.parametrize("shared", [False, True])
+def test_noise_blocks_equal_per_step_draws(shared):
+    from rollout.sampling import NoiseBlocks, race_noise
+
+    B, V, steps = 3, 50, 11
+    like = torch.empty(B, V)
+    gens = (lambda: torch.Generator().manual_seed(9)) if shared else \
+        (lambda: [torch.Generator().manual_seed(s) for s in (9, 2, 9)])
+    ref_gen, blk_gen = gens(), gens()
+    blocks = NoiseBlocks(blk_gen, B, V, steps, "cpu", max_elements=4 * B * V)  # blocks of 4, 4, 3 steps
+    assert blocks.k == 4 and NoiseBlocks.supported(blk_gen)
+    for _ in range(steps):
+        assert torch.equal(blocks.next(), race_noise(like, ref_gen).log())
+    assert not NoiseBlocks.supported(None)
