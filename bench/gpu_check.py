@@ -512,8 +512,9 @@ def section_smoke(args, ctx) -> dict:
     rows, res = [], {"out": out, "stage_seconds": report.get("stage_seconds", {})}
     for r in report.get("rows", []):
         avg = ((r.get("stp3") or {}).get("l2") or {}).get("avg")  # None: no frame parsed (smoke models are toys)
-        res.setdefault("rows_l2", {})[r["name"]] = avg
-        rows.append((f"{r['name']}: test ST-P3 avg L2; format errors", f"{fmt(avg, '.3f')}; "
+        name = r["name"] + ("" if r.get("seed") is None else f" (seed {r['seed']})")
+        res.setdefault("rows_l2", {})[name] = avg
+        rows.append((f"{name}: test ST-P3 avg L2; format errors", f"{fmt(avg, '.3f')}; "
                      f"{fmt(r.get('format_error_rate'), '.0%')}", "(runs; not a result)"))
     rows.append(("stages (total s)", f"{len(res['stage_seconds'])} ({sum(res['stage_seconds'].values()):.0f} s)",
                  "every stage"))

@@ -1,82 +1,309 @@
 """The pipeline's report: ``report.json``, ``report.md`` and the PNG figures of a run directory.
 
-``report.json`` = ``{"recipe": {...}, "rows": [row, ...], "stage_seconds": {...}, "sweeps": {...},
-"figures": [...], "findings": [...]}`` where each row is ``{"name", "title", "params", "checkpoint",
-"n_frames", "n_parsed", "format_errors", "format_error_rate", "l2_per_step" (6 floats, m),
-"collision_per_step" ({method: 6 floats, %}), "stp3", "uniad"}`` for the names of
-``distill.pipeline.ROW_NAMES`` (teacher, gkd, rl, sft_student, student_init, constant_velocity).
+``report.json``:
+  * ``recipe``, ``seeds`` (the student and teacher seeds and what a seed covers);
+  * ``rows``: one per model and seed, ``{"name", "seed", "title", "params", "checkpoint", "n_frames",
+    "n_parsed", "format_errors", "format_error_rate", "l2_per_step" (6 floats, m),
+    "collision_per_step" ({method: 6 floats, %}), "stp3", "uniad"}`` for the names of
+    ``distill.pipeline.ROW_NAMES`` (the constant-velocity row has ``seed`` null);
+  * ``aggregate``: per name, each of ``METRICS`` as ``{"mean", "sd", "min", "max", "n", "values"}``
+    over the seeds whose value exists (``n_missing``: seeds with no parsed frame);
+  * ``closed_loop``: the same two levels for the closed-loop metrics (``CLOSED_METRICS``), with the
+    expert replay as a row;
+  * ``controls``: the capacity control and the learning-rate sweep, where the recipe ran them;
+  * ``sweeps``: the val sweep of every training run; ``findings``: ``[{"id", "holds", "text"}]``;
+  * ``stage_seconds``, ``wall_seconds``, ``figures``.
+Every path in it is relative to the run directory, so a script re-derives every figure from it.
 
-The findings are sentences computed from the numbers (which model is better by how much), so
-the report says what this run shows and nothing else. Figures need matplotlib (the ``plot``
+The findings are computed from the numbers (the paper's three: ordering, closeness, dynamics, and
+every row that failed), so the report says what this run shows and nothing else. ``sd`` is the
+sample standard deviation (n - 1); a single seed has none. Figures need matplotlib (the ``plot``
 extra); without it they are skipped and the report says so.
 """
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from pathlib import Path
 
 from planning_eval.files import atomic_path, atomic_write_text
 
-__all__ = ["write_report", "findings"]
+__all__ = ["write_report", "findings", "aggregate", "METRICS", "CLOSED_METRICS", "COLLAPSE_RATE"]
 
 _TITLES = {"teacher": "Teacher", "gkd": "GKD student", "rl": "RL student", "sft_student": "SFT student",
-           "student_init": "Student before distillation", "constant_velocity": "Constant velocity"}
+           "student_init": "Student before distillation", "constant_velocity": "Constant velocity",
+           "expert": "Expert replay", "sft_long": "SFT student, teacher's budget",
+           "gkd_best_lr": "GKD student, its best lr", "rl_best_lr": "RL student, its best lr",
+           "sft_student_best_lr": "SFT student, its best lr"}
 _KEYS = ("params", "checkpoint", "n_frames", "n_parsed", "format_errors", "format_error_rate", "l2_per_step",
          "collision_per_step", "stp3", "uniad")
+_COLLISION = "box_overlap"
+METRICS = {  # name -> (path into a metrics dict, label)
+    "stp3_l2_1s": (("stp3", "l2", "1s"), "L2 1s"), "stp3_l2_2s": (("stp3", "l2", "2s"), "L2 2s"),
+    "stp3_l2_3s": (("stp3", "l2", "3s"), "L2 3s"), "stp3_l2_avg": (("stp3", "l2", "avg"), "ST-P3 Avg L2"),
+    "uniad_l2_avg": (("uniad", "l2", "avg"), "UniAD Avg L2"),
+    "stp3_col_avg": (("stp3", "collision", _COLLISION, "avg"), "ST-P3 Avg Col. (%)"),
+    "uniad_col_avg": (("uniad", "collision", _COLLISION, "avg"), "UniAD Avg Col. (%)"),
+    "format_error_rate": (("format_error_rate",), "Fmt. Err."),
+}
+CLOSED_METRICS = {
+    "collision_rate": (("aggregate", "collision_rate"), "collision rate"),
+    "progress": (("aggregate", "progress"), "progress / expert"),
+    "final_displacement_m": (("aggregate", "final_displacement_m"), "final displ. (m)"),
+    "mean_tick_displacement_m": (("aggregate", "mean_tick_displacement_m"), "mean displ. (m)"),
+    "max_lateral_deviation_m": (("aggregate", "max_lateral_deviation_m"), "max lat. dev. (m)"),
+    "comfortable_rate": (("aggregate", "comfortable_rate"), "comfortable"),
+    "parse_failure_rate": (("aggregate", "parse_failure_rate"), "parse failures"),
+    "open_loop_stp3_l2_avg": (("open_loop", "stp3", "l2", "avg"), "open-loop ST-P3 L2, first frames"),
+}
+COLLAPSE_RATE = 0.5  # a run whose test answers fail to parse at least this often has collapsed
+_ROW_ORDER = ("teacher", "gkd", "rl", "sft_student", "student_init", "constant_velocity", "expert")
+
+
+def _get(d, path):
+    for k in path:
+        if not isinstance(d, dict) or d.get(k) is None:
+            return None
+        d = d[k]
+    return d
 
 
 def _num(v, digits: int = 3) -> str:
     return "-" if v is None else f"{v:.{digits}f}"
 
 
-def _l2(row: dict) -> float | None:
-    return (row.get("stp3", {}).get("l2") or {}).get("avg")
+def _stat(values: list) -> dict:
+    vals = [float(v) for v in values if v is not None]
+    n = len(vals)
+    mean = sum(vals) / n if n else None
+    sd = math.sqrt(sum((v - mean) ** 2 for v in vals) / (n - 1)) if n > 1 else None
+    return {"mean": mean, "sd": sd, "min": min(vals) if vals else None, "max": max(vals) if vals else None,
+            "n": n, "n_missing": len(values) - n, "values": list(values)}
 
 
-def findings(rows: dict) -> list[str]:
-    """Plain statements comparing the rows (ST-P3 average L2 on parsed frames, format errors)."""
+def aggregate(rows: list[dict], metrics: dict) -> dict:
+    """``{name: {metric: _stat}}`` over the rows of each name (one per seed)."""
+    names = list(dict.fromkeys(r["name"] for r in rows))
+    return {name: {"n_seeds": sum(r["name"] == name for r in rows),
+                   **{m: _stat([_get(r, path) for r in rows if r["name"] == name]) for m, (path, _) in metrics.items()}}
+            for name in names}
+
+
+def _pm(st: dict, digits: int = 3, pct: bool = False) -> str:
+    """``mean ± sd`` (a percentage with ``pct``), ``-`` when no seed has a value."""
+    if st is None or st["mean"] is None:
+        return "-"
+    f = 100.0 if pct else 1.0
+    s = f"{f * st['mean']:.{digits}f}"
+    if st["sd"] is not None:
+        s += f" ± {f * st['sd']:.{digits}f}"
+    return s + ("%" if pct else "")
+
+
+def _seed_range(st: dict, digits: int = 3) -> str:
+    return "" if st["n"] < 2 else f" ({st['min']:.{digits}f}-{st['max']:.{digits}f})"
+
+
+# ---- findings ----------------------------------------------------------------------------------
+def findings(agg: dict, rows: list[dict], sweeps: dict, closed: dict | None = None, controls: dict | None = None,
+             primary_teacher: dict | None = None) -> list[dict]:
+    """The paper's findings computed from the aggregate (module docstring); each ``{"id", "holds", "text"}``."""
     out = []
 
-    def desc(name):
-        r = rows[name]
-        l2 = _l2(r)
-        fe = f"{100 * r['format_error_rate']:.1f}% format errors" if r.get("format_error_rate") is not None else ""
-        return f"{_TITLES[name]} {_num(l2)} m ({fe}, N={r['n_frames']})"
+    def mean(name, metric):
+        return (agg.get(name, {}).get(metric) or {}).get("mean")
 
-    l2 = {k: _l2(v) for k, v in rows.items()}
-    if l2.get("teacher") is not None and l2.get("constant_velocity") is not None:
-        t, cv = l2["teacher"], l2["constant_velocity"]
-        verdict = "beats" if t < cv else "does not beat"
-        rel = f"{100 * abs(cv - t) / cv:.0f}% {'lower' if t < cv else 'higher'}"
-        out.append(f"The teacher {verdict} the constant-velocity baseline on ST-P3 average L2: {t:.3f} m vs "
-                   f"{cv:.3f} m ({rel} than the baseline).")
-        tu = (rows["teacher"].get("uniad", {}).get("l2") or {}).get("avg")
-        cu = (rows["constant_velocity"].get("uniad", {}).get("l2") or {}).get("avg")
-        if tu is not None and cu is not None:
-            t3, c3 = rows["teacher"]["l2_per_step"][5], rows["constant_velocity"]["l2_per_step"][5]
-            out.append(f"On the UniAD average (exact 1/2/3 s) the teacher {'beats' if tu < cu else 'does not beat'} "
-                       f"it: {tu:.3f} m vs {cu:.3f} m; at 3 s {t3:.3f} m vs {c3:.3f} m.")
-    if l2.get("gkd") is not None and l2.get("rl") is not None:
-        g, r = l2["gkd"], l2["rl"]
-        better = "GKD" if g < r else "RL" if r < g else "neither"
-        out.append(f"GKD vs RL: {desc('gkd')} vs {desc('rl')}; {better} is better on L2"
-                   + (f" (RL / GKD = {r / g:.2f}x)." if g > 0 else "."))
-    if l2.get("gkd") is not None and l2.get("teacher") is not None:
-        out.append(f"Gap to the teacher: GKD {100 * (l2['gkd'] - l2['teacher']) / l2['teacher']:+.0f}% L2"
-                   + (f", RL {100 * (l2['rl'] - l2['teacher']) / l2['teacher']:+.0f}%"
-                      if l2.get("rl") is not None else "")
-                   + (f", SFT student {100 * (l2['sft_student'] - l2['teacher']) / l2['teacher']:+.0f}%"
-                      if l2.get("sft_student") is not None else "") + ".")
-    if l2.get("student_init") is not None:
-        moved = [f"{_TITLES[k]} {v:.3f} m" for k, v in l2.items()
-                 if k in ("gkd", "rl", "sft_student") and v is not None]
-        out.append(f"Starting point: {desc('student_init')}; after training: " + ", ".join(moved) + ".")
-    elif "student_init" in rows:
-        out.append(f"Starting point: {desc('student_init')} (no frame parsed).")
+    def desc(name, metric="stp3_l2_avg"):
+        st = agg[name][metric]
+        return f"{_TITLES[name]} {_pm(st)}{_seed_range(st)} m"
+
+    # the teacher against constant velocity
+    t, cv = mean("teacher", "stp3_l2_avg"), mean("constant_velocity", "stp3_l2_avg")
+    if t is not None and cv is not None:
+        out.append({"id": "teacher_vs_constant_velocity", "holds": t < cv,
+                    "text": f"The teacher {'beats' if t < cv else 'does not beat'} the constant-velocity baseline on "
+                            f"ST-P3 average L2: {desc('teacher')} vs {cv:.3f} m ({100 * (cv - t) / cv:+.0f}% of the "
+                            f"baseline), teacher seeds: {agg['teacher']['n_seeds']}."})
+
+    # 1. ordering teacher >= GKD >> RL
+    parts, holds = [], []
+    for metric, label in (("stp3_l2_avg", "ST-P3 L2"), ("uniad_l2_avg", "UniAD L2"),
+                          ("stp3_col_avg", "ST-P3 collision")):
+        t, g, r = (mean(n, metric) for n in ("teacher", "gkd", "rl"))
+        if None in (t, g, r):
+            parts.append(f"{label}: not computable (a row has no parsed frame)")
+            holds.append(False)
+            continue
+        ok = t <= g < r
+        holds.append(ok)
+        sep = _separated(agg["gkd"][metric], agg["rl"][metric])
+        parts.append(f"{label} {'holds' if ok else 'does not hold'} (teacher {_pm(agg['teacher'][metric])}, GKD "
+                     f"{_pm(agg['gkd'][metric])}, RL {_pm(agg['rl'][metric])}"
+                     + (f"; RL / GKD = {r / g:.2f}x" if g > 0 else "") + (f"; GKD and RL {sep}" if sep else "") + ")")
+    if parts:
+        out.append({"id": "ordering", "holds": all(holds),
+                    "text": "Finding 1, ordering teacher >= GKD >> RL (means over seeds): " + "; ".join(parts) + "."})
+
+    # 2. closeness: GKD's gap to the teacher, the share of the start-to-teacher gap each method closes
+    teacher_l2 = (primary_teacher or {}).get("stp3_l2_avg", mean("teacher", "stp3_l2_avg"))
+    per_seed = {}
+    for r in rows:
+        if r["seed"] is not None and r["name"] in ("gkd", "rl", "sft_student", "student_init"):
+            per_seed.setdefault(r["seed"], {})[r["name"]] = _get(r, METRICS["stp3_l2_avg"][0])
+    if teacher_l2 is not None and per_seed:
+        gaps = _stat([(v["gkd"] - teacher_l2) / teacher_l2 if v.get("gkd") is not None else None
+                      for v in per_seed.values()])
+        shares = {}
+        for m in ("gkd", "rl", "sft_student"):
+            shares[m] = _stat([(v["student_init"] - v[m]) / (v["student_init"] - teacher_l2)
+                               if None not in (v.get(m), v.get("student_init")) and v["student_init"] != teacher_l2
+                               else None for v in per_seed.values()])
+        text = (f"Finding 2, closeness: GKD is {_pm(gaps, 1, pct=True)} above its teacher on ST-P3 L2 (the paper: 5%; "
+                f"target here: within 15%, {'met' if gaps['mean'] is not None and gaps['mean'] <= 0.15 else 'not met'})"
+                "; share of the gap from the student's start to the teacher closed: "
+                + ", ".join(f"{_TITLES[m]} {_pm(s, 2)}" for m, s in shares.items()) + ".")
+        out.append({"id": "closeness", "holds": gaps["mean"] is not None and gaps["mean"] <= 0.15, "text": text,
+                    "gkd_gap": gaps, "gap_share_closed": shares})
+
+    # 3. dynamics: the best checkpoint's epoch and whether each run improves at every checkpoint
+    dyn, facts = {}, []
+    for m in ("gkd", "rl", "sft_student"):
+        runs = {k: v for k, v in sweeps.items() if k.split(".")[0] == f"{m}_sweep" and len(k.split(".")) == 2}
+        if not runs:
+            continue
+        best_epochs, steady = [], 0
+        for sweep in runs.values():
+            l2 = [r["stp3_l2_avg"] for r in sweep["rows"]]
+            best_epochs.append(sweep["best_name"])
+            steady += all(a is not None and b is not None and b <= a for a, b in zip(l2, l2[1:]))
+        counts = {e: best_epochs.count(e) for e in dict.fromkeys(best_epochs)}
+        n_ckpt = len(next(iter(runs.values()))["rows"])
+        dyn[m] = {"best": counts, "steady": steady, "n": len(runs), "checkpoints": n_ckpt}
+        facts.append(f"{_TITLES[m]}: best checkpoint " + ", ".join(f"{e} in {c}/{len(runs)}" for e, c in counts.items())
+                     + f"; val L2 improves at every one of its {n_ckpt} checkpoints in {steady}/{len(runs)} seeds")
+    if dyn:
+        paper = None
+        if "gkd" in dyn and "rl" in dyn:
+            last = f"epoch_{dyn['gkd']['checkpoints']}"
+            gkd_late = dyn["gkd"]["best"].get(last, 0) * 2 > dyn["gkd"]["n"]
+            rl_early = sum(c for e, c in dyn["rl"]["best"].items() if e != f"epoch_{dyn['rl']['checkpoints']}") * 2 \
+                > dyn["rl"]["n"]
+            paper = gkd_late and rl_early
+            facts.append(f"the paper's dynamics (RL peaks early, GKD improves to its last epoch) "
+                         f"{'hold' if paper else 'do not hold'} in the majority of seeds")
+        out.append({"id": "dynamics", "holds": paper, "text": "Finding 3, dynamics: " + "; ".join(facts) + ".",
+                    "runs": dyn})
+
+    # every row that failed: format-error collapse
+    for m in ("gkd", "rl", "sft_student", "student_init"):
+        mine = [r for r in rows if r["name"] == m]
+        bad = [r for r in mine if (r.get("format_error_rate") or 0) >= COLLAPSE_RATE]
+        if not mine:
+            continue
+        if bad:
+            when = []
+            for r in bad:
+                sweep = sweeps.get(f"{m}_sweep.s{r['seed']}")
+                first = next((c["name"] for c in (sweep or {}).get("rows", [])
+                              if c["format_error_rate"] >= COLLAPSE_RATE), None)
+                when.append(f"seed {r['seed']}: {100 * r['format_error_rate']:.0f}% on test"
+                            + (f", from {first} on val" if first else ""))
+            out.append({"id": f"collapse_{m}", "holds": True,
+                        "text": f"{_TITLES[m]} collapsed (at least {100 * COLLAPSE_RATE:.0f}% format errors) in "
+                                f"{len(bad)} of {len(mine)} seeds: " + "; ".join(when) + "; its L2 is over the "
+                                "frames it parsed, the seeds without a parsed frame left out of the mean."})
+    if not any(f["id"].startswith("collapse_") for f in out):
+        out.append({"id": "collapse", "holds": False,
+                    "text": f"No student run collapsed: every seed of every row parses at least "
+                            f"{100 * (1 - COLLAPSE_RATE):.0f}% of the test frames."})
+
+    # controls
+    for f in _control_findings(agg, controls, teacher_l2):
+        out.append(f)
+    # closed loop
+    if closed:
+        f = _closed_finding(closed)
+        if f:
+            out.append(f)
     return out
 
 
+def _separated(a: dict, b: dict) -> str:
+    """Whether two seed spreads overlap (mean ± sd), for the ordering's text."""
+    if a["sd"] is None or b["sd"] is None:
+        return ""
+    apart = a["mean"] + a["sd"] < b["mean"] - b["sd"] or b["mean"] + b["sd"] < a["mean"] - a["sd"]
+    return "separated by more than their spread" if apart else "within each other's spread"
+
+
+def _control_findings(agg: dict, controls: dict | None, teacher_l2) -> list[dict]:
+    if not controls:
+        return []
+    out = []
+    long_row = next((r for r in controls.get("rows", []) if r["name"] == "sft_long"), None)
+    if long_row is not None and teacher_l2:
+        l2 = _get(long_row, METRICS["stp3_l2_avg"][0])
+        sft = (agg.get("sft_student", {}).get("stp3_l2_avg") or {}).get("mean")
+        if l2 is not None:
+            gap = (l2 - teacher_l2) / teacher_l2
+            limit = gap > 0.15
+            out.append({"id": "capacity", "holds": not limit, "capacity_gap": gap,
+                        "text": f"Capacity control: the student trained on the ground truth for as long as the "
+                                f"teacher (the same examples and steps) reaches {l2:.3f} m, {100 * gap:+.0f}% against "
+                                f"the teacher's {teacher_l2:.3f} m"
+                                + (f" (the short SFT student: {sft:.3f} m)" if sft is not None else "")
+                                + (": the student's own capacity keeps it more than 15% from the teacher, whatever the"
+                                   " method." if limit else ": at this size a student can get within 15% of the "
+                                   "teacher; what the methods lose is their training budget or their signal.")})
+    best = controls.get("best_lr")
+    if best:
+        parts = []
+        for m, lr in best.items():
+            row = next((r for r in controls["rows"] if r["name"] == f"{m}_best_lr"), None)
+            l2 = _get(row, METRICS["stp3_l2_avg"][0]) if row else None
+            paper = (agg.get(m, {}).get("stp3_l2_avg") or {}).get("values", [None])[0]
+            parts.append(f"{_TITLES[m]} lr {lr:g}: {_num(l2)} m (at the shared lr: {_num(paper)} m)")
+        out.append({"id": "lr_sweep", "holds": None, "best_lr": best,
+                    "text": "Learning-rate sweep (first student seed, chosen on val, scored on test): "
+                            + "; ".join(parts) + "."})
+    return out
+
+
+def _closed_finding(closed: dict) -> dict | None:
+    agg = closed["aggregate"]
+    need = ("gkd", "rl", "sft_student")
+    if not all(n in agg for n in need):
+        return None
+
+    def m(name, metric):
+        return agg[name][metric]["mean"]
+
+    parts = []
+    for name in ("gkd", "rl"):
+        ol_s, ol_m = m("sft_student", "open_loop_stp3_l2_avg"), m(name, "open_loop_stp3_l2_avg")
+        cl_s, cl_m = m("sft_student", "mean_tick_displacement_m"), m(name, "mean_tick_displacement_m")
+        if None in (ol_s, ol_m, cl_s, cl_m) or ol_m == 0 or cl_m == 0:
+            parts.append(f"{_TITLES[name]}: not computable")
+            continue
+        parts.append(f"{_TITLES[name]} vs SFT student: open loop (first frames) SFT / {name.upper()} = "
+                     f"{ol_s / ol_m:.2f}x, closed loop (mean displacement from the expert) {cl_s / cl_m:.2f}x, "
+                     f"collision rate {_pm(agg[name]['collision_rate'], 2)} vs "
+                     f"{_pm(agg['sft_student']['collision_rate'], 2)}")
+    g = agg["gkd"]
+    widen = None
+    ol = (m("sft_student", "open_loop_stp3_l2_avg"), m("gkd", "open_loop_stp3_l2_avg"))
+    cl = (m("sft_student", "mean_tick_displacement_m"), m("gkd", "mean_tick_displacement_m"))
+    if None not in ol + cl and ol[1] and cl[1]:
+        widen = cl[0] / cl[1] > ol[0] / ol[1]
+    return {"id": "closed_loop", "holds": widen,
+            "text": "Closed loop: " + "; ".join(parts) + ". The closed loop "
+                    + ("widens" if widen else "does not widen" if widen is not None else "leaves undetermined")
+                    + " the gap between GKD and the SFT student (a ratio above 1 favours the on-policy student; "
+                    f"GKD seeds: {g['n_seeds']})."}
+
+
+# ---- figures -----------------------------------------------------------------------------------
 def _load_curve(run_dir: Path) -> list[dict]:
     path = run_dir / "metrics.jsonl"
     if not path.is_file():
@@ -85,23 +312,31 @@ def _load_curve(run_dir: Path) -> list[dict]:
         return [json.loads(line) for line in f if line.strip()]
 
 
-def _figures(out: Path, sweeps: dict) -> tuple[list[str], str | None]:
+_COLOURS = {"teacher": "tab:blue", "gkd": "tab:green", "rl": "tab:red", "sft_student": "tab:orange",
+            "student_init": "tab:grey", "constant_velocity": "tab:purple", "expert": "black"}
+
+
+def _figures(out: Path, recipe, sweeps: dict, results: dict) -> tuple[list[str], str | None]:
     try:
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
     except ImportError:
         return [], "matplotlib is not installed (pip install -e '.[plot]'): figures skipped"
+    import numpy as np
+
     from planning_eval import layout, load_info, load_messages
-    from planning_eval.figures import pick_frame, plot_frame
+    from planning_eval.figures import pick_frame, plot_closed_loop, plot_frame
     from planning_eval.loaders import load_predictions
 
     made = []
-    # 1. qualitative: a hard turn of the test split, every model's plan
+    s0, t0 = recipe.student_seeds[0], recipe.primary_teacher_seed
+    # 1. qualitative: a hard turn of the test split, every model's plan (first seeds)
     records = load_info(layout.info_file(out / "data"))
     tokens = [r["token"] for r in load_messages(layout.split_file(out / "data", "test"))]
     preds = {}
-    for name in ("teacher", "gkd", "rl", "sft_student"):
-        path = out / "eval" / "test" / name / "pred.pkl"
+    for name, stage in (("teacher", f"teacher.t{t0}"), ("gkd", f"gkd.s{s0}"), ("rl", f"rl.s{s0}"),
+                        ("sft_student", f"sft_student.s{s0}")):
+        path = out / "eval" / "test" / stage / "pred.pkl"
         if path.is_file():
             preds[_TITLES[name]] = load_predictions(path)  # the restricted unpickler
     usable = {k: v for k, v in preds.items() if v}
@@ -110,21 +345,24 @@ def _figures(out: Path, sweeps: dict) -> tuple[list[str], str | None]:
     except ValueError:  # no frame parsed by every model: the hardest turn, models that parsed it
         token = pick_frame(records, "turn", tokens=tokens)
     plot_frame(records[token], {k: v.get(token) for k, v in preds.items()}, out / "qualitative.png",
-               title=f"test frame {token[:8]}: ground truth vs each model")
+               title=f"test frame {token[:8]}: ground truth vs each model (seed {s0})")
     made.append("qualitative.png")
 
-    # 2. training curves: loss and KL estimate per step
+    # 2. training curves: loss and KL estimate per step, one line per seed
     fig = Figure(figsize=(11, 4), dpi=120)
     FigureCanvasAgg(fig)
     ax_loss, ax_kl = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
     for name in ("teacher", "student_init", "gkd", "rl", "sft_student"):
-        curve = _load_curve(out / name)
-        if not curve:
-            continue
-        steps = [c["step"] for c in curve]
-        ax_loss.plot(steps, [c["loss"] for c in curve], label=_TITLES.get(name, name), linewidth=1)
-        if name in ("gkd", "rl"):
-            ax_kl.plot(steps, [c["kl_estimate"] for c in curve], label=_TITLES[name], linewidth=1)
+        runs = sorted((out / name).glob("[st][0-9]*")) if (out / name).is_dir() else []
+        for k, run in enumerate(r for r in runs if "_lr" not in r.name):
+            curve = _load_curve(run)
+            if not curve:
+                continue
+            steps = [c["step"] for c in curve]
+            label = _TITLES[name] if k == 0 else None
+            ax_loss.plot(steps, [c["loss"] for c in curve], label=label, linewidth=0.8, color=_COLOURS[name])
+            if name in ("gkd", "rl"):
+                ax_kl.plot(steps, [c["kl_estimate"] for c in curve], label=label, linewidth=0.8, color=_COLOURS[name])
     ax_loss.set(xlabel="optimizer step", ylabel="training loss", title="loss per step (each run's own objective)")
     ax_loss.set_yscale("symlog", linthresh=1e-2)  # the RL objective is negative
     ax_kl.set(xlabel="optimizer step", ylabel="mean log pS(y) - log pT(y)", title="KL estimate on trained tokens")
@@ -134,19 +372,49 @@ def _figures(out: Path, sweeps: dict) -> tuple[list[str], str | None]:
     _save(fig, out / "training_curves.png")
     made.append("training_curves.png")
 
-    # 3. the checkpoint sweep on val
+    # 3. the checkpoint sweep on val: every seed thin, the mean thick
     fig = Figure(figsize=(6, 4), dpi=120)
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)
-    for name, sweep in sweeps.items():
-        pts = [(i + 1, r["stp3_l2_avg"]) for i, r in enumerate(sweep["rows"]) if r["stp3_l2_avg"] is not None]
-        if pts:
-            ax.plot(*zip(*pts), "-o", label=_TITLES[name], markersize=3)
-    ax.set(xlabel="checkpoint (epoch)", ylabel="val ST-P3 avg L2 (m)", title="checkpoint sweep on val")
+    for name in ("teacher", "gkd", "rl", "sft_student"):
+        runs = [v for k, v in sweeps.items() if k.split(".")[0] == f"{name}_sweep" and len(k.split(".")) == 2]
+        series = [[r["stp3_l2_avg"] for r in v["rows"]] for v in runs]
+        for k, vals in enumerate(series):
+            pts = [(i + 1, v) for i, v in enumerate(vals) if v is not None]
+            if pts:
+                ax.plot(*zip(*pts), "-", color=_COLOURS[name], linewidth=0.5, alpha=0.5)
+        n = max((len(v) for v in series), default=0)
+        means = [(i + 1, sum(c) / len(c)) for i in range(n)
+                 if (c := [v[i] for v in series if i < len(v) and v[i] is not None])]
+        if means:
+            ax.plot(*zip(*means), "-o", label=_TITLES[name], color=_COLOURS[name], markersize=3)
+    ax.set(xlabel="checkpoint (epoch)", ylabel="val ST-P3 avg L2 (m)",
+           title="checkpoint sweep on val (thin: each seed; thick: mean)")
     ax.grid(True, linewidth=0.3)
     _legend(ax)  # a smoke run's checkpoints may parse no frame: nothing drawn, no legend
     _save(fig, out / "checkpoint_sweep.png")
     made.append("checkpoint_sweep.png")
+
+    # 4. closed loop: the first seed's models and the references on the first episodes
+    paths = {}
+    ref = results.get("closed_loop_reference", {}).get("rows", {})
+    mine = results.get(f"closed_loop.s{s0}", {}).get("rows", {})
+    for title, row in ((_TITLES["teacher"], ref.get(f"teacher.t{t0}")), (_TITLES["gkd"], mine.get(f"gkd.s{s0}")),
+                       (_TITLES["rl"], mine.get(f"rl.s{s0}")), (_TITLES["sft_student"], mine.get(f"sft_student.s{s0}")),
+                       (_TITLES["constant_velocity"], ref.get("constant_velocity"))):
+        if row is not None:
+            paths[title] = np.asarray(row["paths"])
+    if paths:
+        from planning_eval import closed_loop as sim
+        from planning_eval import synthetic
+
+        episodes = synthetic.generate_episodes(recipe.closed_loop_episodes, recipe.closed_loop_seed,
+                                               duration=recipe.closed_loop_duration, max_objects=recipe.max_objects)
+        # the objects each drive came near (the episodes' road holds many more)
+        shown = [sim.near_drive_view(ep, *(p[e] for p in paths.values()))
+                 for e, ep in enumerate(episodes[: len(next(iter(paths.values())))])]
+        plot_closed_loop(shown, paths, out / "closed_loop.png")
+        made.append("closed_loop.png")
     return made, None
 
 
@@ -160,60 +428,158 @@ def _save(fig, path: Path) -> None:
         fig.savefig(tmp, bbox_inches="tight", format="png")
 
 
-def write_report(out: Path, recipe, stages: dict, rows: dict, best: dict) -> dict:
+# ---- the report ----------------------------------------------------------------------------------
+def _split(stage_row: str) -> tuple[str, int | None]:
+    """``gkd.s1`` -> (``gkd``, 1); ``teacher.t0`` -> (``teacher``, 0)."""
+    base, _, tag = stage_row.partition(".")
+    return base, int(tag[1:]) if tag else None
+
+
+def _rows(results: dict, prefix: str) -> list[dict]:
+    rows = []
+    for stage, res in results.items():
+        if stage.split(".")[0] != prefix:
+            continue
+        for key, m in res["rows"].items():
+            name, seed = _split(key)
+            rows.append({"name": name, "seed": seed, "title": _TITLES.get(name, name),
+                         **({k: m.get(k) for k in _KEYS} if prefix == "test" else m)})
+    return rows
+
+
+def _ordered(rows: list[dict]) -> list[dict]:
+    order = {n: i for i, n in enumerate(_ROW_ORDER)}
+    return sorted(rows, key=lambda r: (order.get(r["name"], len(order)), r["seed"] if r["seed"] is not None else -1))
+
+
+def _aggregate_table(agg: dict, metrics: dict, names) -> list[str]:
+    cols = list(metrics)
+    head = "| Method | seeds | " + " | ".join(metrics[c][1] for c in cols) + " |"
+    lines = [head, "|" + "---|" * (len(cols) + 2)]
+    for name in names:
+        if name not in agg:
+            continue
+        a = agg[name]
+        cells = []
+        for c in cols:
+            pct = c in ("format_error_rate", "collision_rate", "comfortable_rate", "parse_failure_rate")
+            cell = _pm(a[c], 1 if pct else 3, pct=pct)
+            if a[c]["n"] == 0:
+                cell = "n/a (no frame parsed)"
+            elif a[c]["n_missing"]:
+                cell += f" ({a[c]['n_missing']} of {a[c]['n'] + a[c]['n_missing']} seeds n/a)"
+            cells.append(cell)
+        lines.append(f"| {_TITLES.get(name, name)} | {a['n_seeds']} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def write_report(out: Path, recipe, results: dict, *, wall_seconds: float | None = None) -> dict:
     """Write report.json / report.md / figures for a finished pipeline run; returns the report dict."""
+    from distill.pipeline import constant_velocity_metrics
     from planning_eval.loaders import write_json
     from planning_eval.metrics import format_table
 
     out = Path(out)
-    sweeps = {k[: -len("_sweep")]: v for k, v in stages.items() if k.endswith("_sweep")}
-    figures, note = _figures(out, sweeps)
-    facts = findings(rows)
+    rows = _rows(results, "test")
+    cv = constant_velocity_metrics(out / "data", "test")
+    rows.append({"name": "constant_velocity", "seed": None, "title": _TITLES["constant_velocity"], "params": 0,
+                 **{k: cv.get(k) for k in _KEYS if k != "params"}, "checkpoint": None})
+    rows = _ordered(rows)
+    agg = aggregate(rows, METRICS)
+    sweeps = {k: v for k, v in results.items() if "_sweep" in k.split(".")[0]}
+    closed = None
+    if any(k.split(".")[0] in ("closed_loop", "closed_loop_reference") for k in results):
+        crow = _ordered(_rows(results, "closed_loop") + _rows(results, "closed_loop_reference"))
+        for r in crow:
+            r.pop("paths", None)
+        closed = {"rows": crow, "aggregate": aggregate(crow, CLOSED_METRICS)}
+    controls = None
+    if "test_controls" in results:
+        crows = [{"name": _split(k)[0], "seed": _split(k)[1], "title": _TITLES.get(_split(k)[0], k),
+                  **{f: m.get(f) for f in _KEYS}} for k, m in results["test_controls"]["rows"].items()]
+        controls = {"rows": crows, "best_lr": results["test_controls"].get("best_lr")}
+    primary = next((r for r in rows if r["name"] == "teacher" and r["seed"] == recipe.primary_teacher_seed), None)
+    facts = findings(agg, rows, sweeps, closed, controls,
+                     {"stp3_l2_avg": _get(primary, METRICS["stp3_l2_avg"][0])} if primary else None)
+    figures, note = _figures(out, recipe, sweeps, results)
+    stage_seconds = {k: round(v["seconds"], 1) for k, v in results.items()}
     report = {
         "recipe": dataclasses.asdict(recipe),
-        "rows": [{"name": name, "title": _TITLES[name], **{k: rows[name].get(k) for k in _KEYS}} for name in rows],
-        "stage_seconds": {k: round(v["seconds"], 1) for k, v in stages.items()},
-        "sweeps": {k: v["rows"] for k, v in sweeps.items()},
-        "figures": figures,
-        "findings": facts,
+        "seeds": {"students": list(recipe.student_seeds), "teachers": list(recipe.teacher_seeds),
+                  "teacher_of_the_students": recipe.primary_teacher_seed,
+                  "covers": "a student seed: the student's random initialisation, its data order and its rollouts' "
+                            "sampling (warm-up and the three runs); a teacher seed: the teacher's initialisation and "
+                            "data order; the data, tokenizer and the teacher of the students are shared"},
+        "rows": rows, "aggregate": agg, "closed_loop": closed, "controls": controls,
+        "sweeps": sweeps, "findings": facts, "stage_seconds": stage_seconds,
+        "wall_seconds": None if wall_seconds is None else round(wall_seconds, 1), "figures": figures,
     }
     write_json(out / "report.json", report, indent=1)
 
-    total = sum(v["seconds"] for v in stages.values())
+    teacher_params = primary["params"] if primary else 0
+    student_params = next((r["params"] for r in rows if r["name"] == "student_init"), 0)
+    n_s, n_t = len(recipe.student_seeds), len(recipe.teacher_seeds)
     lines = [
         f"# drive-distill pipeline report: recipe `{recipe.name}`",
         "",
         f"Synthetic GPT-Driver scenes: {recipe.num_train} train / {recipe.num_val} val / {recipe.num_test} test "
-        f"frames (seed {recipe.data_seed}). Teacher `{recipe.teacher_model}` "
-        f"({rows['teacher']['params']:,} parameters), students `{recipe.student_model}` "
-        f"({rows['student_init']['params']:,} parameters, "
-        f"{rows['teacher']['params'] / max(rows['student_init']['params'], 1):.1f}x smaller). Best checkpoints "
-        "chosen on val, scored here on the held-out test split; greedy decoding, "
-        f"{recipe.max_new_tokens} new tokens. Tokenizer: a {stages.get('tokenizer', {}).get('size', '?')}-token BPE, "
-        f"numbers cut as `{recipe.tokenizer_numbers}` (distill.tokenizer). Chat template "
-        f"`{recipe.chat_template}` (distill.chat); GKD and RL losses normalised `{recipe.distill_loss_norm}` "
-        "(train.loss_norm), the SFT stages `global`.",
+        f"frames (seed {recipe.data_seed}). Teacher `{recipe.teacher_model}` ({teacher_params:,} parameters), "
+        f"students `{recipe.student_model}` ({student_params:,} parameters, "
+        f"{teacher_params / max(student_params, 1):.1f}x smaller). Best checkpoints chosen on val, scored here on "
+        f"the held-out test split; greedy decoding, {recipe.max_new_tokens} new tokens. Tokenizer: a "
+        f"{results.get('tokenizer', {}).get('size', '?')}-token BPE, numbers cut as `{recipe.tokenizer_numbers}` "
+        f"(distill.tokenizer). Chat template `{recipe.chat_template}` (distill.chat); GKD and RL losses normalised "
+        f"`{recipe.distill_loss_norm}` (train.loss_norm), the SFT stages `global`.",
         "",
-        format_table([(_TITLES[n], rows[n]) for n in rows]),
+        f"Seeds: {n_s} student seed(s) {list(recipe.student_seeds)}, {n_t} teacher seed(s) "
+        f"{list(recipe.teacher_seeds)}" + (" (the teacher row is a single seed)" if n_t == 1 else "")
+        + f". {report['seeds']['covers'][0].upper() + report['seeds']['covers'][1:]}. Cells: mean ± sample "
+        "standard deviation over the seeds.",
+        "",
+        "## Open loop (test split), mean ± sd over seeds",
+        "",
+        *_aggregate_table(agg, METRICS, _ROW_ORDER),
+        "",
         "## What this run shows",
         "",
-        *[f"- {s}" for s in facts],
+        *[f"- {f['text']}" for f in facts],
         "",
-        "## Checkpoints",
+    ]
+    if closed:
+        cfg = closed["rows"][0]["config"]
+        lines += [
+            f"## Closed loop: {recipe.closed_loop_episodes} synthetic episodes of {recipe.closed_loop_duration:g} s, "
+            f"re-planning every {recipe.closed_loop_replan_every:g} s (planning_eval.closed_loop)",
+            "",
+            f"Tracker `{cfg['tracker']}`, fallback `{cfg['fallback']}`; non-reactive agents. Collision rate, "
+            "comfortable and parse failures are fractions of episodes (parse failures: of planner calls); "
+            "displacements from the expert's path in m; the last column is the open-loop ST-P3 L2 of the same "
+            "model on the episodes' first frames.",
+            "",
+            *_aggregate_table(closed["aggregate"], CLOSED_METRICS, _ROW_ORDER),
+            "",
+        ]
+    if controls:
+        lines += ["## Controls (first student seed)", "",
+                  format_table([(r["title"], r) for r in controls["rows"]]), ""]
+    lines += [
+        "## Every seed (test split)",
         "",
-        "| Model | chosen | val ST-P3 avg L2 per checkpoint |",
+        format_table([(r["title"] + (f" (seed {r['seed']})" if r["seed"] is not None else ""), r) for r in rows]),
+        "## Checkpoints (val ST-P3 avg L2 per checkpoint; chosen)",
+        "",
+        "| Run | chosen | per checkpoint |",
         "|---|---|---|",
-        *[f"| {_TITLES[k]} | {Path(best[k]).name} | "
-          + ", ".join(f"{r['name']}: {_num(r['stp3_l2_avg'])}" for r in v["rows"]) + " |"
-          for k, v in sweeps.items()],
-        f"| {_TITLES['student_init']} | {Path(best['student_init']).name} | (not swept: the common start) |",
+        *[f"| {k.replace('_sweep', '')} | {v['best_name']} | "
+          + ", ".join(f"{r['name']}: {_num(r['stp3_l2_avg'])}" for r in v["rows"]) + " |" for k, v in sweeps.items()],
         "",
         "## Wall time per stage",
         "",
-        "| stage | seconds |",
-        "|---|---|",
-        *[f"| {k} | {v['seconds']:.0f} |" for k, v in stages.items()],
-        f"| total | {total:.0f} |",
+        "| stage | seconds | threads |",
+        "|---|---|---|",
+        *[f"| {k} | {v['seconds']:.0f} | {v.get('threads', '-')} |" for k, v in results.items()],
+        f"| sum of stages | {sum(v['seconds'] for v in results.values()):.0f} | |",
+        *([f"| wall time of the pipeline | {wall_seconds:.0f} | |"] if wall_seconds is not None else []),
         "",
         "## Figures",
         "",

@@ -68,36 +68,32 @@ def doc_spans(text: str) -> list[tuple[int, str, tuple[str, ...]]]:
     return spans
 
 
-def _closing(text: str, start: int) -> int:
-    """Index of the parenthesis closing the one at ``start``."""
+def _scan(text: str, start: int = 0):
+    """Each character of ``text`` from ``start``: (index, character, bracket depth after it, whether it
+    is part of a quoted string, its quotes included)."""
     depth, quote = 0, None
     for i in range(start, len(text)):
         c = text[i]
-        if quote:
-            quote = None if c == quote else quote
-        elif c in "'\"":
-            quote = c
-        elif c in "([{":
-            depth += 1
-        elif c in ")]}":
-            depth -= 1
-            if depth == 0:
-                return i
+        if quote or c in "'\"":
+            quote = (None if c == quote else quote) if quote else c
+            yield i, c, depth, True
+            continue
+        depth += (c in "([{") - (c in ")]}")
+        yield i, c, depth, False
+
+
+def _closing(text: str, start: int) -> int:
+    """Index of the parenthesis closing the one at ``start``."""
+    for i, c, depth, quoted in _scan(text, start):
+        if not quoted and c in ")]}" and depth == 0:
+            return i
     raise ValueError(f"unbalanced parentheses in {text!r}")
 
 
 def _split_args(inner: str) -> list[str]:
-    items, depth, quote, cur = [], 0, None, ""
-    for c in inner:
-        if quote:
-            quote = None if c == quote else quote
-        elif c in "'\"":
-            quote = c
-        elif c in "([{":
-            depth += 1
-        elif c in ")]}":
-            depth -= 1
-        elif c == "," and depth == 0:
+    items, cur = [], ""
+    for _, c, depth, quoted in _scan(inner):
+        if not quoted and c == "," and depth == 0:
             items.append(cur.strip())
             cur = ""
             continue

@@ -16,60 +16,101 @@ def smoke_run(tmp_path_factory):
 
 @pytest.mark.slow
 def test_smoke_recipe_runs_every_stage_and_reports_every_row(smoke_run):
-    from distill.pipeline import RECIPES, ROW_NAMES, STAGES
+    from distill.pipeline import RECIPES, ROW_NAMES, STUDENT_ROWS, stage_graph
 
     out, report, logs = smoke_run
-    for stage in STAGES[:-1]:  # the report itself is not a stage marker
-        marker = out / "stages" / f"{stage}.json"
-        assert marker.is_file(), stage
+    recipe = RECIPES["smoke"]
+    nodes = stage_graph(recipe, out)
+    assert {n.name for n in nodes} >= {"data", "tokenizer", "teacher.t0", "gkd.s0", "gkd.s1", "rl_sweep.s1",
+                                       "test.s1", "closed_loop.s0", "closed_loop_reference", "sft_long.s0",
+                                       "gkd_lr.s0.lr0.003", "test_controls"}
+    for node in nodes:
+        marker = out / "stages" / f"{node.name}.json"
+        assert marker.is_file(), node.name
         assert json.loads(marker.read_text())["seconds"] >= 0
     on_disk = json.loads((out / "report.json").read_text())
-    assert [r["name"] for r in on_disk["rows"]] == list(ROW_NAMES) == [r["name"] for r in report["rows"]]
+    assert on_disk == json.loads(json.dumps(report))
+    # one row per model and seed: the teacher per teacher seed, the students per student seed
+    seeds = {(r["name"], r["seed"]) for r in on_disk["rows"]}
+    assert seeds == ({("teacher", 0), ("constant_velocity", None)}
+                     | {(n, s) for n in STUDENT_ROWS for s in recipe.student_seeds})
+    assert set(on_disk["aggregate"]) == set(ROW_NAMES)
+    for name, agg in on_disk["aggregate"].items():
+        assert agg["n_seeds"] == (len(recipe.student_seeds) if name in STUDENT_ROWS else 1)
+        for stat in agg["stp3_l2_avg"], agg["format_error_rate"]:
+            assert set(stat) == {"mean", "sd", "min", "max", "n", "n_missing", "values"}
     for row in on_disk["rows"]:
         for key in ("params", "checkpoint", "n_frames", "format_errors", "l2_per_step", "collision_per_step",
                     "stp3", "uniad"):
             assert key in row, (row["name"], key)
         assert row["n_frames"] == 8
-    rows = {r["name"]: r for r in on_disk["rows"]}
-    assert rows["constant_velocity"]["format_errors"] == 0 and len(rows["constant_velocity"]["l2_per_step"]) == 6
-    assert rows["teacher"]["params"] > 3 * rows["gkd"]["params"] > 0  # the ~5x smaller student
-    assert set(on_disk["stage_seconds"]) >= set(STAGES[:-1])
+        if row["checkpoint"] is not None:  # relative to the run directory
+            assert not row["checkpoint"].startswith("/") and (out / row["checkpoint"] / "config.json").is_file()
+    assert str(out) not in (out / "report.json").read_text()
+    rows = {(r["name"], r["seed"]): r for r in on_disk["rows"]}
+    cv = rows[("constant_velocity", None)]
+    assert cv["format_errors"] == 0 and len(cv["l2_per_step"]) == 6
+    assert on_disk["aggregate"]["constant_velocity"]["stp3_l2_avg"]["mean"] == cv["stp3"]["l2"]["avg"]
+    assert rows[("teacher", 0)]["params"] > 3 * rows[("gkd", 1)]["params"] > 0  # the ~5x smaller student
+    # every finding is computed and every failed row reported (the smoke models parse nothing)
+    ids = [f["id"] for f in on_disk["findings"]]
+    assert {"ordering", "dynamics", "lr_sweep", "closed_loop"} <= set(ids)
+    for f in on_disk["findings"]:
+        assert f["text"] and f["holds"] in (True, False, None)
+    for name in STUDENT_ROWS:
+        collapsed = [r for r in on_disk["rows"] if r["name"] == name and r["format_error_rate"] >= 0.5]
+        assert (f"collapse_{name}" in ids) == bool(collapsed)
+    # the closed loop: every student seed, the teacher, constant velocity and the expert replay
+    closed = on_disk["closed_loop"]
+    assert {(r["name"], r["seed"]) for r in closed["rows"]} == (
+        {("teacher", 0), ("constant_velocity", None), ("expert", None)}
+        | {(n, s) for n in STUDENT_ROWS for s in recipe.student_seeds})
+    expert = closed["aggregate"]["expert"]
+    assert expert["collision_rate"]["mean"] == 0 and expert["progress"]["mean"] == pytest.approx(1.0)
+    assert {r["name"] for r in on_disk["controls"]["rows"]} == {"sft_long", "gkd_best_lr", "rl_best_lr",
+                                                                "sft_student_best_lr"}
+    assert set(on_disk["stage_seconds"]) == {n.name for n in nodes} and on_disk["wall_seconds"] > 0
     tok_stage = json.loads((out / "stages" / "tokenizer.json").read_text())
     assert tok_stage["numbers"] == RECIPES["mini"].tokenizer_numbers  # smoke cuts numbers as the miniature does
     assert tok_stage["chat_template"] == "qwen3_nothink"
     md = (out / "report.md").read_text()
     assert "numbers cut as `decimal`" in md and "Chat template `qwen3_nothink`" in md
+    assert "2 student seed(s) [0, 1], 1 teacher seed(s) [0] (the teacher row is a single seed)" in md
     # the teacher's template travels into every student checkpoint; config.json carries the stop ids
     from distill.chat import template_kind
     from distill.tokenizer import load_tokenizer
 
-    teacher_template = load_tokenizer(out / "teacher" / "epoch_1").chat_template
-    for name in ("teacher", "student_init", "gkd", "rl", "sft_student"):
-        tok = load_tokenizer(next(p for p in (out / name).iterdir() if p.name.startswith(("epoch_", "step_"))))
-        assert template_kind(tok) == "qwen3_nothink" and tok.chat_template == teacher_template, name
-    config = json.loads((out / "gkd" / "epoch_1" / "config.json").read_text())
+    teacher_template = load_tokenizer(out / "teacher" / "t0" / "epoch_1").chat_template
+    for run in ("teacher/t0", "student_init/s1", "gkd/s0", "rl/s1", "sft_student/s0"):
+        tok = load_tokenizer(next(p for p in (out / run).iterdir() if p.name.startswith(("epoch_", "step_"))))
+        assert template_kind(tok) == "qwen3_nothink" and tok.chat_template == teacher_template, run
+    config = json.loads((out / "gkd" / "s0" / "epoch_1" / "config.json").read_text())
     assert config["eos_token_id"] == tok.convert_tokens_to_ids("<|im_end|>")
-    assert (out / "gkd" / "epoch_1" / "generation_config.json").is_file()
+    assert (out / "gkd" / "s0" / "epoch_1" / "generation_config.json").is_file()
     for title in ("Teacher", "GKD student", "RL student", "SFT student", "Student before distillation",
-                  "Constant velocity"):
+                  "Constant velocity", "Expert replay", "GKD student (seed 1)"):
         assert f"| {title} |" in md
-    for png in ("qualitative.png", "training_curves.png", "checkpoint_sweep.png"):
+    for png in ("qualitative.png", "training_curves.png", "checkpoint_sweep.png", "closed_loop.png"):
         assert (out / png).stat().st_size > 1000, png
     # every trained model has per-epoch checkpoints that were swept on val
-    for name in ("teacher", "gkd", "rl", "sft_student"):
-        assert (out / name / "epoch_1" / "model.safetensors").is_file()
-        assert len(on_disk["sweeps"][name]) == 2
+    for stage in ("teacher_sweep.t0", "gkd_sweep.s0", "rl_sweep.s1", "sft_student_sweep.s1", "sft_long_sweep.s0"):
+        assert len(on_disk["sweeps"][stage]["rows"]) == 2
+    # the seeds differ: another student initialisation and data order
+    from safetensors.torch import load_file
+
+    w0, w1 = (load_file(out / f"student_init/s{s}/step_2/model.safetensors") for s in (0, 1))
+    assert any(not (w0[k] == w1[k]).all() for k in w0)
 
 
 @pytest.mark.slow
 def test_second_invocation_reuses_finished_stages(smoke_run):
-    from distill.pipeline import RECIPES, STAGES, run_pipeline
+    from distill.pipeline import RECIPES, run_pipeline, stage_graph
 
     out, report, _ = smoke_run
     logs = []
     again = run_pipeline(RECIPES["smoke"], out, log=logs.append)
     reused = [line for line in logs if "reused" in line]
-    assert len(reused) == len(STAGES) - 1, logs
+    assert len(reused) == len(stage_graph(RECIPES["smoke"], out)), logs
     assert [r["l2_per_step"] for r in again["rows"]] == [r["l2_per_step"] for r in report["rows"]]
 
 
@@ -87,8 +128,8 @@ def test_a_folder_of_another_recipe_is_refused(smoke_run):
         run_pipeline(other, out, log=lambda s: None)
     # another loss normalisation of the students: the teacher's stages still serve, the students' do not
     seq = dataclasses.replace(RECIPES["smoke"], name="smoke-sequence", distill_loss_norm="sequence")
-    run_pipeline(seq, out, log=lambda s: None, stop_after="student_init")
-    with pytest.raises(ValueError, match=r"stage 'gkd' .*distill_loss_norm: 'global' there, 'sequence' now"):
+    run_pipeline(seq, out, log=lambda s: None, stop_after="teacher_sweep")
+    with pytest.raises(ValueError, match=r"stage 'gkd.s0' .*distill_loss_norm: 'global' there, 'sequence' now"):
         run_pipeline(seq, out, log=lambda s: None)
 
 
@@ -121,6 +162,91 @@ def test_stop_after_and_unknown_stage(tmp_path):
     assert set(stages) == {"data"} and (tmp_path / "data" / "train.json").is_file()
     with pytest.raises(ValueError, match="stop_after"):
         run_pipeline(RECIPES["smoke"], tmp_path, stop_after="nope")
+
+
+def test_recipe_seeds_are_checked():
+    import dataclasses
+
+    from distill.pipeline import RECIPES
+
+    for bad in ((), (0, 0), (-1,)):
+        with pytest.raises(ValueError, match="student_seeds must be distinct integers"):
+            dataclasses.replace(RECIPES["smoke"], student_seeds=bad)
+    with pytest.raises(ValueError, match="lr_sweep"):
+        dataclasses.replace(RECIPES["smoke"], lr_sweep=(RECIPES["smoke"].student_lr,))
+
+
+@pytest.mark.slow
+def test_workers_run_independent_stages_in_child_processes(tmp_path):
+    """--workers 2: the two seeds' warm-ups run at once, each in a child process with its log; a
+    worker whose dependency is missing fails with the stage named."""
+    import dataclasses
+
+    from distill import pipeline
+
+    recipe = dataclasses.replace(pipeline.RECIPES["smoke"], student_init_steps=3)
+    logs = []
+    results = pipeline.run_pipeline(recipe, tmp_path, log=logs.append, stop_after="student_init", workers=2,
+                                    threads=2)
+    assert set(results) == {"data", "tokenizer", "student_init.s0", "student_init.s1"}
+    assert all(r["threads"] == 1 for r in results.values())
+    started = [i for i, line in enumerate(logs) if "started" in line and "student_init" in line]
+    first_done = min(i for i, line in enumerate(logs) if "finished" in line and "student_init" in line)
+    assert len(started) == 2 and max(started) < first_done  # both running before either finished
+    for s in (0, 1):
+        assert (tmp_path / "logs" / f"student_init.s{s}.log").is_file()
+        assert (tmp_path / "student_init" / f"s{s}" / "step_3" / "model.safetensors").is_file()
+    with pytest.raises(RuntimeError, match=r"--only 'gkd.s0': stage 'teacher_sweep.t0' has not finished"):
+        pipeline.main(["--out", str(tmp_path), "--only", "gkd.s0"])
+    with pytest.raises(ValueError, match="no such stage"):
+        pipeline.main(["--out", str(tmp_path), "--only", "nope.s9"])
+
+
+def _row(name, seed, l2, fmt=0.0, col=0.1):
+    per = None if l2 is None else {"1s": l2 / 2, "2s": l2, "3s": 1.5 * l2, "avg": l2}
+    return {"name": name, "seed": seed, "format_error_rate": fmt, "n_frames": 10,
+            "stp3": {"l2": per, "collision": {"box_overlap": {"avg": col}}},
+            "uniad": {"l2": {"avg": 2 * l2} if l2 is not None else None, "collision": {"box_overlap": {"avg": col}}}}
+
+
+def test_findings_from_known_numbers():
+    """The three findings and the collapse sentence on rows whose answers are known by hand."""
+    from distill.report import METRICS, aggregate, findings
+
+    rows = [_row("teacher", 0, 1.0, col=0.1), _row("constant_velocity", None, 1.1)]
+    for s, (g, r, sft, start) in enumerate([(1.1, 2.0, 1.3, 2.0), (1.2, 2.2, 1.3, 2.2), (1.3, None, 1.4, 2.4)]):
+        rows += [_row("gkd", s, g, col=0.2), _row("rl", s, r, fmt=1.0 if r is None else 0.0, col=0.5),
+                 _row("sft_student", s, sft), _row("student_init", s, start)]
+    agg = aggregate(rows, METRICS)
+    assert agg["gkd"]["stp3_l2_avg"]["mean"] == pytest.approx(1.2) and agg["gkd"]["stp3_l2_avg"]["sd"] == \
+        pytest.approx(0.1)
+    assert agg["rl"]["stp3_l2_avg"]["n"] == 2 and agg["rl"]["stp3_l2_avg"]["n_missing"] == 1
+
+    def sweep(vals):
+        rows_ = [{"name": f"epoch_{i + 1}", "stp3_l2_avg": v, "format_error_rate": 0.0} for i, v in enumerate(vals)]
+        best = min(range(len(vals)), key=lambda i: vals[i])
+        return {"rows": rows_, "best_name": f"epoch_{best + 1}"}
+    sweeps = {f"gkd_sweep.s{s}": sweep([3.0, 2.0, 1.5]) for s in range(3)}
+    sweeps.update({f"rl_sweep.s{s}": sweep([2.0, 2.5, 3.0]) for s in range(3)})
+    sweeps["rl_sweep.s2"]["rows"][1]["format_error_rate"] = 1.0
+    facts = {f["id"]: f for f in findings(agg, rows, sweeps)}
+    assert facts["teacher_vs_constant_velocity"]["holds"] is True
+    assert facts["ordering"]["holds"] is True and "RL / GKD = 1.75x" in facts["ordering"]["text"]
+    gap = facts["closeness"]["gkd_gap"]
+    assert gap["mean"] == pytest.approx(0.2) and gap["sd"] == pytest.approx(0.1)
+    assert facts["closeness"]["holds"] is False and "20.0 ± 10.0% above its teacher" in facts["closeness"]["text"]
+    share = facts["closeness"]["gap_share_closed"]
+    assert share["gkd"]["values"] == pytest.approx([0.9, 10 / 12, 1.1 / 1.4])
+    assert share["rl"]["values"][:2] == [0.0, 0.0] and share["rl"]["values"][2] is None
+    dyn = facts["dynamics"]["runs"]
+    assert dyn["gkd"]["best"] == {"epoch_3": 3} and dyn["gkd"]["steady"] == 3
+    assert dyn["rl"]["best"] == {"epoch_1": 3} and dyn["rl"]["steady"] == 0 and facts["dynamics"]["holds"] is True
+    assert "RL student collapsed (at least 50% format errors) in 1 of 3 seeds: seed 2: 100% on test, from " \
+           "epoch_2 on val" in facts["collapse_rl"]["text"]
+    assert "collapse_gkd" not in facts
+    # GKD worse than RL: the ordering does not hold
+    rows2 = [dict(r) for r in rows if r["name"] != "rl"] + [_row("rl", s, 1.05) for s in range(3)]
+    assert {f["id"]: f for f in findings(aggregate(rows2, METRICS), rows2, sweeps)}["ordering"]["holds"] is False
 
 
 def test_dry_run_of_the_paper_presets(capsys):
@@ -188,7 +314,7 @@ def test_eval_generate_and_score_cli_on_a_trained_checkpoint(smoke_run, tmp_path
     import eval as eval_script
 
     out, _, _ = smoke_run
-    ckpt, data = out / "teacher" / "epoch_2", out / "data"
+    ckpt, data = out / "teacher" / "t0" / "epoch_2", out / "data"
     metrics = eval_script.main(["generate", "--checkpoint", str(ckpt), "--data", str(data), "--split", "val",
                                 "--out", str(tmp_path / "g"), "--max-new-tokens", "16", "--batch-size", "3",
                                 "--limit", "5"])
