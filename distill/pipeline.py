@@ -53,7 +53,10 @@ values (``_train_config``), so every run of a pipeline is an ordinary ``train.py
 Workers: ``--workers N`` runs up to N stages at once, each in a child process
 (``python -m distill.pipeline --only STAGE``) with ``threads // N`` torch threads (and
 ``OMP_WAIT_POLICY=PASSIVE`` unless set): on a small CPU the tiny models scale poorly with threads,
-so two one-thread stages finish sooner than one two-thread stage after another. A stage's numbers
+so two one-thread stages finish sooner than one two-thread stage after another. The first
+teacher is the exception (``Node.solo``): it is the critical path (every distilled student waits for
+it), and its larger model does scale, so it trains alone with all ``threads`` (on 2 cores: 1,500 steps
+at ~1.5 it/s on one thread beside a student stage, ~2.9 it/s alone on two). A stage's numbers
 depend on its thread count (float reductions take other paths), so the stage records it.
 
 Checkpoint selection: the lowest ST-P3 average L2 on val among the checkpoints whose format
@@ -370,6 +373,7 @@ class Node:
     name: str
     deps: tuple[str, ...]
     fn: Callable[[dict], dict]
+    solo: bool = False  # under --workers: runs alone, with every thread (the critical path; module docstring)
 
 
 def stage_graph(recipe: Recipe, out: Path, log=print) -> list[Node]:
@@ -380,8 +384,8 @@ def stage_graph(recipe: Recipe, out: Path, log=print) -> list[Node]:
     data = out / "data"
     nodes: list[Node] = []
 
-    def add(name, deps, fn):
-        nodes.append(Node(name, tuple(deps), fn))
+    def add(name, deps, fn, solo=False):
+        nodes.append(Node(name, tuple(deps), fn, solo))
 
     add("data", (), lambda r: {"counts": synthetic.write_dataset(
         data, recipe.num_train, recipe.num_val, recipe.data_seed, num_test=recipe.num_test,
@@ -432,7 +436,8 @@ def stage_graph(recipe: Recipe, out: Path, log=print) -> list[Node]:
             init = random_init("teacher", recipe.teacher_model, 1 + 1000 * t, f"t{t}")
             return train_run("sft", f"teacher/t{t}", init, None, recipe.teacher_epochs, recipe.teacher_lr, seed=t,
                              group_by_length=recipe.teacher_group_by_length)
-        add(f"teacher.t{t}", ("tokenizer",), teacher)
+        # every distilled student waits for the first teacher: it trains alone, on all threads, under --workers
+        add(f"teacher.t{t}", ("tokenizer",), teacher, solo=t == recipe.primary_teacher_seed)
         add(f"teacher_sweep.t{t}", (f"teacher.t{t}",), sweep(f"teacher.t{t}", f"teacher/t{t}"))
     teacher_sweep = f"teacher_sweep.t{recipe.primary_teacher_seed}"
 
@@ -622,13 +627,14 @@ def _add_wall(out: Path, seconds: float) -> float:
 def _run_parallel(recipe: Recipe, out: Path, nodes: list[Node], log, workers: int, threads: int) -> dict:
     """Each node in a child process once its dependencies are done, at most ``workers`` at a time."""
     child_threads = max(1, threads // workers)
+    by_name = {n.name: n for n in nodes}
     results = {n.name: r for n in nodes if (r := _finished(out, n.name, recipe)) is not None}
     for name, r in results.items():
         log(f"[{name}] done before ({r['seconds']:.0f} s), reused")
     pending = [n for n in nodes if n.name not in results]
     running: dict[str, tuple[subprocess.Popen, Path]] = {}
     failed = []
-    env = dict(os.environ, OMP_NUM_THREADS=str(child_threads))
+    env = dict(os.environ)
     env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     root = str(Path(__file__).resolve().parents[1])  # the children import this checkout, wherever they start
     env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
@@ -636,15 +642,21 @@ def _run_parallel(recipe: Recipe, out: Path, nodes: list[Node], log, workers: in
     try:
         while pending or running:
             ready = [n for n in pending if all(d in results for d in n.deps)]
-            while ready and len(running) < workers and not failed:
-                node = ready.pop(0)
+            # in graph order; a solo node waits for the running ones to end, and nothing starts beside it
+            while ready and not failed and not any(by_name[r].solo for r in running):
+                node = ready[0]
+                if (running and node.solo) or len(running) >= workers:
+                    break
+                ready.pop(0)
                 pending.remove(node)
+                n_threads = threads if node.solo else child_threads
                 log_path = out / "logs" / f"{node.name}.log"
                 cmd = [sys.executable, "-m", "distill.pipeline", "--out", str(out), "--only", node.name,
-                       "--threads", str(child_threads)]
+                       "--threads", str(n_threads)]
                 with open(log_path, "a") as f:
-                    running[node.name] = (subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env), log_path)
-                log(f"[{node.name}] started ({child_threads} thread(s), log {log_path})")
+                    running[node.name] = (subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT,
+                                                           env=dict(env, OMP_NUM_THREADS=str(n_threads))), log_path)
+                log(f"[{node.name}] started ({n_threads} thread(s), log {log_path})")
             if not running:
                 if failed:
                     break

@@ -178,21 +178,32 @@ def test_recipe_seeds_are_checked():
 
 @pytest.mark.slow
 def test_workers_run_independent_stages_in_child_processes(tmp_path):
-    """--workers 2: the two seeds' warm-ups run at once, each in a child process with its log; a
-    worker whose dependency is missing fails with the stage named."""
+    """--workers 2: the first teacher (a solo stage) trains alone on both threads; then the two
+    seeds' warm-ups run at once, each in a child process with its log and one thread; a worker whose
+    dependency is missing fails with the stage named."""
     import dataclasses
 
     from distill import pipeline
 
-    recipe = dataclasses.replace(pipeline.RECIPES["smoke"], student_init_steps=3)
+    recipe = dataclasses.replace(pipeline.RECIPES["smoke"], student_init_steps=3, teacher_epochs=1)
+    (tmp_path / "stages").mkdir()
+    (tmp_path / "stages" / "recipe.json").write_text(json.dumps(dataclasses.asdict(recipe)))
+    wanted = ("data", "tokenizer", "teacher.t0", "student_init.s0", "student_init.s1")
+    nodes = [n for n in pipeline.stage_graph(recipe, tmp_path) if n.name in wanted]
+    assert [n.name for n in nodes if n.solo] == ["teacher.t0"]
     logs = []
-    results = pipeline.run_pipeline(recipe, tmp_path, log=logs.append, stop_after="student_init", workers=2,
-                                    threads=2)
-    assert set(results) == {"data", "tokenizer", "student_init.s0", "student_init.s1"}
-    assert all(r["threads"] == 1 for r in results.values())
-    started = [i for i, line in enumerate(logs) if "started" in line and "student_init" in line]
-    first_done = min(i for i, line in enumerate(logs) if "finished" in line and "student_init" in line)
-    assert len(started) == 2 and max(started) < first_done  # both running before either finished
+    results = pipeline._run_parallel(recipe, tmp_path, nodes, logs.append, workers=2, threads=2)
+    assert set(results) == set(wanted)
+    assert {k: r["threads"] for k, r in results.items()} == {"data": 1, "tokenizer": 1, "teacher.t0": 2,
+                                                              "student_init.s0": 1, "student_init.s1": 1}
+
+    def at(event, stage):
+        return [i for i, line in enumerate(logs) if line.startswith(f"[{stage}] {event}")]
+    (t_start,), (t_done,) = at("started", "teacher.t0"), at("finished", "teacher.t0")
+    assert not [line for line in logs[t_start + 1:t_done] if "started" in line]  # nothing beside the teacher
+    started = [i for s in (0, 1) for i in at("started", f"student_init.s{s}")]
+    first_done = min(i for s in (0, 1) for i in at("finished", f"student_init.s{s}"))
+    assert len(started) == 2 and min(started) > t_done and max(started) < first_done  # both at once
     for s in (0, 1):
         assert (tmp_path / "logs" / f"student_init.s{s}.log").is_file()
         assert (tmp_path / "student_init" / f"s{s}" / "step_3" / "model.safetensors").is_file()
