@@ -55,9 +55,10 @@ Workers: ``--workers N`` runs up to N stages at once, each in a child process
 ``OMP_WAIT_POLICY=PASSIVE`` unless set): on a small CPU the tiny models scale poorly with threads,
 so two one-thread stages finish sooner than one two-thread stage after another. The first
 teacher is the exception (``Node.solo``): it is the critical path (every distilled student waits for
-it), and its larger model does scale, so it trains alone with all ``threads`` (on 2 cores: 1,500 steps
-measured at ~1.5 it/s on one thread beside a student stage, ~2.1 it/s alone on two). A stage's numbers
-depend on its thread count (float reductions take other paths), so the stage records it.
+it), and its larger model does scale, so it trains alone with all ``threads``. On 2 cores its 1,500
+steps ran at ~1.5 it/s on one thread beside a student stage, and alone on two in 7 min 20 s
+(3.4 it/s, quiet machine). A stage's numbers depend on its thread count (float reductions take other
+paths), so the stage records it.
 
 Checkpoint selection: the lowest ST-P3 average L2 on val among the checkpoints whose format
 error rate is within 2 points of the best rate (a checkpoint that parses few frames cannot win
