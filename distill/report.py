@@ -291,16 +291,24 @@ def _closed_finding(closed: dict) -> dict | None:
                      f"collision rate {_pm(agg[name]['collision_rate'], 2)} vs "
                      f"{_pm(agg['sft_student']['collision_rate'], 2)}")
     g = agg["gkd"]
-    widen = None
+    widen, apart = None, ""
     ol = (m("sft_student", "open_loop_stp3_l2_avg"), m("gkd", "open_loop_stp3_l2_avg"))
     cl = (m("sft_student", "mean_tick_displacement_m"), m("gkd", "mean_tick_displacement_m"))
     if None not in ol + cl and ol[1] and cl[1]:
         widen = cl[0] / cl[1] > ol[0] / ol[1]
-    return {"id": "closed_loop", "holds": widen,
+        apart = _separated(agg["gkd"]["mean_tick_displacement_m"], agg["sft_student"]["mean_tick_displacement_m"])
+    spread = ""
+    if apart:
+        spread = (f"; in closed loop GKD's and the SFT student's mean displacements are {apart} "
+                  f"({_pm(agg['gkd']['mean_tick_displacement_m'], 2)} vs "
+                  f"{_pm(agg['sft_student']['mean_tick_displacement_m'], 2)} m)")
+    # the finding holds only where the widening is larger than the seeds' spread
+    holds = None if widen is None else bool(widen and apart.startswith("separated"))
+    return {"id": "closed_loop", "holds": holds, "widens": widen,
             "text": "Closed loop: " + "; ".join(parts) + ". The closed loop "
                     + ("widens" if widen else "does not widen" if widen is not None else "leaves undetermined")
                     + " the gap between GKD and the SFT student (a ratio above 1 favours the on-policy student; "
-                    f"GKD seeds: {g['n_seeds']})."}
+                    f"GKD seeds: {g['n_seeds']}){spread}."}
 
 
 # ---- figures -----------------------------------------------------------------------------------

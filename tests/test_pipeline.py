@@ -260,6 +260,40 @@ def test_findings_from_known_numbers():
     assert {f["id"]: f for f in findings(aggregate(rows2, METRICS), rows2, sweeps)}["ordering"]["holds"] is False
 
 
+def _closed_row(name, seed, displacement, open_loop, col=0.25):
+    return {"name": name, "seed": seed,
+            "aggregate": {"collision_rate": col, "progress": 0.8, "final_displacement_m": 2 * displacement,
+                          "mean_tick_displacement_m": displacement, "max_lateral_deviation_m": 1.0,
+                          "comfortable_rate": 0.5, "parse_failure_rate": 0.0},
+            "open_loop": {"stp3": {"l2": {"avg": open_loop}}}}
+
+
+def test_closed_loop_finding_needs_more_than_the_spread():
+    """The closed-loop finding: a widening within the seeds' spread is reported as such and does not hold."""
+    from distill.report import CLOSED_METRICS, aggregate, findings
+
+    def facts(gkd_disp, sft_disp):
+        rows = [_closed_row("gkd", s, d, 2.0) for s, d in enumerate(gkd_disp)]
+        rows += [_closed_row("sft_student", s, d, 2.0) for s, d in enumerate(sft_disp)]
+        rows += [_closed_row("rl", s, 20.0, 3.0) for s in range(3)]
+        closed = {"rows": rows, "aggregate": aggregate(rows, CLOSED_METRICS)}
+        return {f["id"]: f for f in findings({}, [], {}, closed=closed)}["closed_loop"]
+
+    # open loop level (1.00x); closed loop GKD 10 +- 0.5 m against SFT 12 +- 0.5 m: wider and apart
+    apart = facts([9.5, 10.0, 10.5], [11.5, 12.0, 12.5])
+    assert apart["widens"] is True and apart["holds"] is True
+    assert "open loop (first frames) SFT / GKD = 1.00x, closed loop (mean displacement from the expert) 1.20x" \
+        in apart["text"]
+    assert "separated by more than their spread (10.00 ± 0.50 vs 12.00 ± 0.50 m)" in apart["text"]
+    # the same means with a spread of 3 m: wider, but within the spread
+    close = facts([7.0, 10.0, 13.0], [9.0, 12.0, 15.0])
+    assert close["widens"] is True and close["holds"] is False
+    assert "within each other's spread (10.00 ± 3.00 vs 12.00 ± 3.00 m)" in close["text"]
+    # GKD behind in closed loop: no widening
+    behind = facts([13.0, 14.0, 15.0], [11.0, 12.0, 13.0])
+    assert behind["widens"] is False and behind["holds"] is False and "does not widen" in behind["text"]
+
+
 def test_dry_run_of_the_paper_presets(capsys):
     import train as train_script
     from distill.dryrun import PHASES
