@@ -219,7 +219,7 @@ def findings(agg: dict, rows: list[dict], sweeps: dict, closed: dict | None = No
                             f"{100 * (1 - COLLAPSE_RATE):.0f}% of the test frames."})
 
     # controls
-    for f in _control_findings(agg, controls, teacher_l2):
+    for f in _control_findings(agg, controls, teacher_l2, sweeps):
         out.append(f)
     # closed loop
     if closed:
@@ -237,7 +237,7 @@ def _separated(a: dict, b: dict) -> str:
     return "separated by more than their spread" if apart else "within each other's spread"
 
 
-def _control_findings(agg: dict, controls: dict | None, teacher_l2) -> list[dict]:
+def _control_findings(agg: dict, controls: dict | None, teacher_l2, sweeps: dict | None = None) -> list[dict]:
     if not controls:
         return []
     out = []
@@ -258,16 +258,81 @@ def _control_findings(agg: dict, controls: dict | None, teacher_l2) -> list[dict
                                    "teacher; what the methods lose is their training budget or their signal.")})
     best = controls.get("best_lr")
     if best:
-        parts = []
+        parts, at_best, val = [], {}, {}
         for m, lr in best.items():
             row = next((r for r in controls["rows"] if r["name"] == f"{m}_best_lr"), None)
-            l2 = _get(row, METRICS["stp3_l2_avg"][0]) if row else None
+            l2 = at_best[m] = _get(row, METRICS["stp3_l2_avg"][0]) if row else None
             paper = (agg.get(m, {}).get("stp3_l2_avg") or {}).get("values", [None])[0]
-            parts.append(f"{_TITLES[m]} lr {lr:g}: {_num(l2)} m (at the shared lr: {_num(paper)} m)")
-        out.append({"id": "lr_sweep", "holds": None, "best_lr": best,
+            val[m] = _lr_val(sweeps or {}, m)
+            tried = ", ".join(val[m])
+            parts.append(f"{_TITLES[m]} lr {lr:g}: {_num(l2)} m (at the shared lr: {_num(paper)} m"
+                         + (f"; val per lr: {tried}" if tried else "") + ")")
+        ratio = ""
+        if at_best.get("gkd") and at_best.get("rl"):
+            ratio = f" At each method's best lr, RL / GKD = {at_best['rl'] / at_best['gkd']:.2f}x."
+        out.append({"id": "lr_sweep", "holds": None, "best_lr": best, "val_per_lr": val,
                     "text": "Learning-rate sweep (first student seed, chosen on val, scored on test): "
-                            + "; ".join(parts) + "."})
+                            + "; ".join(parts) + "." + ratio})
     return out
+
+
+def _lr_val(sweeps: dict, method: str) -> list[str]:
+    """``["3e-4: 1.832", "1e-3 (shared): 2.143", "3e-3: collapsed (100% format errors)"]`` for one method.
+
+    The shared rate's sweep is ``{method}_sweep.s<k>`` of the lowest student seed; the others are
+    ``{method}_lr_sweep.s<k>.lr<lr>``; each entry is its best checkpoint's val ST-P3 L2.
+    """
+    seeds = sorted(int(k.rsplit(".s", 1)[1]) for k in sweeps if k.startswith(f"{method}_sweep.s"))
+    if not seeds:
+        return []
+    s0 = seeds[0]
+    cands = [(None, sweeps[f"{method}_sweep.s{s0}"])]
+    prefix = f"{method}_lr_sweep.s{s0}.lr"
+    cands += [(float(k[len(prefix):]), v) for k, v in sweeps.items() if k.startswith(prefix)]
+    if len(cands) < 2:
+        return []
+    shared = cands[0][1].get("fields", {}).get("student_lr")
+    out = []
+    for lr, res in sorted(cands, key=lambda c: c[0] if c[0] is not None else (shared or 0.0)):
+        name = f"{shared:g} (shared)" if lr is None and shared is not None else "shared" if lr is None else f"{lr:g}"
+        fmt, l2 = res.get("best_format_error_rate"), res.get("best_stp3_l2_avg")
+        if l2 is None or (fmt is not None and fmt >= COLLAPSE_RATE):
+            out.append(f"{name}: collapsed ({100 * (fmt or 1.0):.0f}% format errors at its best checkpoint)")
+        else:
+            out.append(f"{name}: {l2:.3f}")
+    return out
+
+
+def _grad_norm_finding(out: Path) -> dict | None:
+    """The students' gradient norms before clipping, from their runs' ``metrics.jsonl``.
+
+    Per method, over the logged steps of every seed's run at the shared learning rate: the median
+    norm and the share of steps above the run's clip (``train.grad_clip`` of its run_config.json).
+    A method clipped at every step takes steps of a fixed length whatever its gradient says, which
+    is what the learning-rate sweep then tests.
+    """
+    stats = {}
+    for name in ("gkd", "rl", "sft_student"):
+        norms, clipped = [], 0
+        for run in sorted((out / name).glob("s[0-9]*")) if (out / name).is_dir() else []:
+            if "_lr" in run.name or not (run / "run_config.json").is_file():
+                continue
+            clip = json.loads((run / "run_config.json").read_text())["train"].get("grad_clip")
+            for row in _load_curve(run):
+                g = row.get("grad_norm")
+                if g is not None:
+                    norms.append(float(g))
+                    clipped += clip is not None and g > clip
+        if norms:
+            norms.sort()
+            stats[name] = {"median": norms[len(norms) // 2], "max": norms[-1], "clipped_share": clipped / len(norms),
+                           "logged_steps": len(norms)}
+    if not stats:
+        return None
+    parts = [f"{_TITLES[n]} median {st['median']:.2f} (max {st['max']:.2f}), above the clip in "
+             f"{100 * st['clipped_share']:.0f}% of {st['logged_steps']} logged steps" for n, st in stats.items()]
+    return {"id": "grad_norm", "holds": None, "grad_norm": stats,
+            "text": "Gradient norms before clipping (every seed's run at the shared lr): " + "; ".join(parts) + "."}
 
 
 def _closed_finding(closed: dict) -> dict | None:
@@ -509,6 +574,9 @@ def write_report(out: Path, recipe, results: dict, *, wall_seconds: float | None
     primary = next((r for r in rows if r["name"] == "teacher" and r["seed"] == recipe.primary_teacher_seed), None)
     facts = findings(agg, rows, sweeps, closed, controls,
                      {"stp3_l2_avg": _get(primary, METRICS["stp3_l2_avg"][0])} if primary else None)
+    grad = _grad_norm_finding(out)
+    if grad:
+        facts.append(grad)
     figures, note = _figures(out, recipe, sweeps, results)
     stage_seconds = {k: round(v["seconds"], 1) for k, v in results.items()}
     report = {
@@ -587,7 +655,8 @@ def write_report(out: Path, recipe, results: dict, *, wall_seconds: float | None
         "|---|---|---|",
         *[f"| {k} | {v['seconds']:.0f} | {v.get('threads', '-')} |" for k, v in results.items()],
         f"| sum of stages | {sum(v['seconds'] for v in results.values()):.0f} | |",
-        *([f"| wall time of the pipeline | {wall_seconds:.0f} | |"] if wall_seconds is not None else []),
+        *([f"| wall time of the pipeline (summed over its invocations) | {wall_seconds:.0f} | |"]
+          if wall_seconds is not None else []),
         "",
         "## Figures",
         "",

@@ -54,7 +54,12 @@ def test_smoke_recipe_runs_every_stage_and_reports_every_row(smoke_run):
     assert rows[("teacher", 0)]["params"] > 3 * rows[("gkd", 1)]["params"] > 0  # the ~5x smaller student
     # every finding is computed and every failed row reported (the smoke models parse nothing)
     ids = [f["id"] for f in on_disk["findings"]]
-    assert {"ordering", "dynamics", "lr_sweep", "closed_loop"} <= set(ids)
+    assert {"ordering", "dynamics", "lr_sweep", "closed_loop", "grad_norm"} <= set(ids)
+    facts = {f["id"]: f for f in on_disk["findings"]}
+    for name in ("gkd", "rl", "sft_student"):  # the val result of every learning rate, the shared one included
+        tried = facts["lr_sweep"]["val_per_lr"][name]
+        assert len(tried) == 1 + len(recipe.lr_sweep) and sum("(shared)" in t for t in tried) == 1
+        assert facts["grad_norm"]["grad_norm"][name]["logged_steps"] > 0
     for f in on_disk["findings"]:
         assert f["text"] and f["holds"] in (True, False, None)
     for name in STUDENT_ROWS:
