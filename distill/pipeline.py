@@ -712,6 +712,9 @@ def main(argv=None) -> dict:
                    help="train.loss_norm of the gkd and rl stages (default: the recipe's)")
     p.add_argument("--controls", action="store_true",
                    help="also the capacity control (sft_long) and the learning-rate sweep (lr_sweep 3e-4, 3e-3)")
+    p.add_argument("--teacher-seeds", default=None, metavar="0,1,2",
+                   help="teacher seeds (the first teaches every student; the others give the teacher row its "
+                        "spread, a teacher's SFT each); default: the recipe's")
     p.add_argument("--only", default=None, help=argparse.SUPPRESS)  # a worker of --workers
     args = p.parse_args(argv)
     if args.threads:
@@ -721,6 +724,12 @@ def main(argv=None) -> dict:
     recipe = RECIPES[args.recipe]
     if args.distill_loss_norm:
         recipe = dataclasses.replace(recipe, distill_loss_norm=args.distill_loss_norm)
+    if args.teacher_seeds:
+        try:
+            seeds = tuple(int(x) for x in args.teacher_seeds.split(","))
+        except ValueError:
+            p.error(f"--teacher-seeds: comma-separated integers, got {args.teacher_seeds!r}")
+        recipe = dataclasses.replace(recipe, teacher_seeds=seeds)
     if args.controls:
         recipe = dataclasses.replace(recipe, capacity_control=True,
                                      lr_sweep=recipe.lr_sweep or tuple(lr for lr in (3e-4, 3e-3)

@@ -169,6 +169,19 @@ def test_stop_after_and_unknown_stage(tmp_path):
         run_pipeline(RECIPES["smoke"], tmp_path, stop_after="nope")
 
 
+def test_teacher_seeds_flag(tmp_path, capsys):
+    """--teacher-seeds reaches the recipe a run records; a malformed list is an error naming the flag."""
+    import json
+
+    from distill import pipeline
+
+    pipeline.main(["--recipe", "smoke", "--out", str(tmp_path), "--stop-after", "data", "--teacher-seeds", "0,3"])
+    assert json.loads((tmp_path / "stages" / "recipe.json").read_text())["teacher_seeds"] == [0, 3]
+    with pytest.raises(SystemExit):
+        pipeline.main(["--recipe", "smoke", "--out", str(tmp_path), "--teacher-seeds", "0,x"])
+    assert "--teacher-seeds: comma-separated integers, got '0,x'" in capsys.readouterr().err
+
+
 def test_recipe_seeds_are_checked():
     import dataclasses
 
