@@ -32,7 +32,9 @@ Stages are named ``<base>.<seed>`` (``gkd.s1``: the GKD student of student seed 
      (``planning_eval.closed_loop``), with the open-loop L2 of their first frames beside it.
  10. Controls, where the recipe asks for them (``capacity_control``, ``lr_sweep``): the student
      trained on the ground truth for as long as the teacher (``sft_long.s<k>``: the teacher's
-     examples, epochs and learning rate, from the same random student), and each method at the
+     examples, epochs and learning rate, from the same random student), GKD for as long
+     (``gkd_long.s<k>``: the teacher's examples and epochs at the students' learning rate, from the
+     seed's warm-up), and each method at the
      other learning rates of ``lr_sweep`` (``<method>_lr.s<k>.lr<value>``), chosen on val.
  11. ``report``: ``report.md``, ``report.json``, figures (``distill.report``): every row as mean,
      standard deviation and range over the seeds, per-seed rows, the paper's three findings computed.
@@ -132,7 +134,7 @@ class Recipe:
     closed_loop_duration: float = 8.0
     closed_loop_replan_every: float = 1.0
     closed_loop_seed: int = 1
-    capacity_control: bool = False  # sft_long: the student trained on the ground truth for as long as the teacher
+    capacity_control: bool = False  # sft_long, gkd_long: the student trained for as long as the teacher
     lr_sweep: tuple[float, ...] = ()  # each method also at these learning rates (first student seed)
 
     def __post_init__(self):
@@ -184,14 +186,15 @@ STAGE_FIELDS = {
     "student_init": _STUDENT_INIT, "gkd": _DISTILLED, "gkd_sweep": _DISTILLED, "rl": _DISTILLED,
     "rl_sweep": _DISTILLED, "sft_student": _SFT_STUDENT, "sft_student_sweep": _SFT_STUDENT + _EVAL,
     "test": _DISTILLED, "closed_loop": _DISTILLED + _CLOSED, "closed_loop_reference": _TEACHER + _EVAL + _CLOSED,
-    "sft_long": _SFT_LONG, "sft_long_sweep": _SFT_LONG + _EVAL, "gkd_lr": _DISTILLED, "gkd_lr_sweep": _DISTILLED,
+    "sft_long": _SFT_LONG, "sft_long_sweep": _SFT_LONG + _EVAL, "gkd_long": _DISTILLED, "gkd_long_sweep": _DISTILLED,
+    "gkd_lr": _DISTILLED, "gkd_lr_sweep": _DISTILLED,
     "rl_lr": _DISTILLED, "rl_lr_sweep": _DISTILLED, "sft_student_lr": _SFT_STUDENT,
     "sft_student_lr_sweep": _SFT_STUDENT + _EVAL, "test_controls": _DISTILLED + _SFT_LONG + ("lr_sweep",),
 }
 STAGES = ("data", "tokenizer", "teacher", "teacher_sweep", "student_init", "gkd", "gkd_sweep", "rl", "rl_sweep",
           "sft_student", "sft_student_sweep", "test", "closed_loop", "closed_loop_reference", "sft_long",
-          "sft_long_sweep", "gkd_lr", "gkd_lr_sweep", "rl_lr", "rl_lr_sweep", "sft_student_lr",
-          "sft_student_lr_sweep", "test_controls", "report")  # base names, in order
+          "sft_long_sweep", "gkd_long", "gkd_long_sweep", "gkd_lr", "gkd_lr_sweep", "rl_lr", "rl_lr_sweep",
+          "sft_student_lr", "sft_student_lr_sweep", "test_controls", "report")  # base names, in order
 HEARTBEAT_SECONDS = 5.0  # how often a running stage records its time so far (a killed attempt still counts)
 
 
@@ -531,6 +534,15 @@ def stage_graph(recipe: Recipe, out: Path, log=print) -> list[Node]:
         add(f"sft_long_sweep.s{s0}", (f"sft_long.s{s0}",), sweep(f"sft_long.s{s0}", f"sft_long/s{s0}"))
         control_deps.append(f"sft_long_sweep.s{s0}")
         control_tests[f"sft_long.s{s0}"] = lambda r: best_of(r, f"sft_long_sweep.s{s0}")
+
+        def gkd_long(r):
+            """GKD for the teacher's budget: its epochs over every training example, from the warm-up."""
+            return train_run("gkd", f"gkd_long/s{s0}", str(out / r[f"student_init.s{s0}"]["checkpoints"][-1]),
+                             best_of(r, teacher_sweep), recipe.teacher_epochs, recipe.student_lr, seed=s0)
+        add(f"gkd_long.s{s0}", (f"student_init.s{s0}", teacher_sweep), gkd_long)
+        add(f"gkd_long_sweep.s{s0}", (f"gkd_long.s{s0}",), sweep(f"gkd_long.s{s0}", f"gkd_long/s{s0}"))
+        control_deps.append(f"gkd_long_sweep.s{s0}")
+        control_tests[f"gkd_long.s{s0}"] = lambda r: best_of(r, f"gkd_long_sweep.s{s0}")
     for lr in recipe.lr_sweep:
         for name, method in METHODS.items():
             tag = f"{name}_lr.s{s0}.lr{lr:g}"
@@ -711,7 +723,8 @@ def main(argv=None) -> dict:
     p.add_argument("--distill-loss-norm", choices=("global", "sequence", "legacy"), default=None,
                    help="train.loss_norm of the gkd and rl stages (default: the recipe's)")
     p.add_argument("--controls", action="store_true",
-                   help="also the capacity control (sft_long) and the learning-rate sweep (lr_sweep 3e-4, 3e-3)")
+                   help="also the capacity controls (sft_long, gkd_long) and the learning-rate sweep "
+                        "(lr_sweep 3e-4, 3e-3)")
     p.add_argument("--teacher-seeds", default=None, metavar="0,1,2",
                    help="teacher seeds (the first teaches every student; the others give the teacher row its "
                         "spread, a teacher's SFT each); default: the recipe's")

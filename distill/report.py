@@ -34,6 +34,7 @@ __all__ = ["write_report", "findings", "aggregate", "METRICS", "CLOSED_METRICS",
 _TITLES = {"teacher": "Teacher", "gkd": "GKD student", "rl": "RL student", "sft_student": "SFT student",
            "student_init": "Student before distillation", "constant_velocity": "Constant velocity",
            "expert": "Expert replay", "sft_long": "SFT student, teacher's budget",
+           "gkd_long": "GKD student, teacher's budget",
            "gkd_best_lr": "GKD student, its best lr", "rl_best_lr": "RL student, its best lr",
            "sft_student_best_lr": "SFT student, its best lr"}
 _KEYS = ("params", "checkpoint", "n_frames", "n_parsed", "format_errors", "format_error_rate", "l2_per_step",
@@ -248,11 +249,20 @@ def _control_findings(agg: dict, controls: dict | None, teacher_l2, sweeps: dict
         if l2 is not None:
             gap = (l2 - teacher_l2) / teacher_l2
             limit = gap > 0.15
-            out.append({"id": "capacity", "holds": not limit, "capacity_gap": gap,
+            gkd_row = next((r for r in controls.get("rows", []) if r["name"] == "gkd_long"), None)
+            gkd_l2 = _get(gkd_row, METRICS["stp3_l2_avg"][0]) if gkd_row else None
+            gkd_gap = (gkd_l2 - teacher_l2) / teacher_l2 if gkd_l2 is not None else None
+            gkd_short = (agg.get("gkd", {}).get("stp3_l2_avg") or {}).get("values", [None])[0]
+            gkd_text = ""
+            if gkd_row is not None:
+                gkd_text = (f"; GKD for as long (the teacher's examples and epochs, from the warm-up) reaches "
+                            f"{_num(gkd_l2)} m" + (f", {100 * gkd_gap:+.0f}%" if gkd_gap is not None else "")
+                            + (f" (the short GKD run of the same seed: {gkd_short:.3f} m)" if gkd_short else ""))
+            out.append({"id": "capacity", "holds": not limit, "capacity_gap": gap, "gkd_long_gap": gkd_gap,
                         "text": f"Capacity control: the student trained on the ground truth for as long as the "
                                 f"teacher (the same examples and steps) reaches {l2:.3f} m, {100 * gap:+.0f}% against "
                                 f"the teacher's {teacher_l2:.3f} m"
-                                + (f" (the short SFT student: {sft:.3f} m)" if sft is not None else "")
+                                + (f" (the short SFT student: {sft:.3f} m)" if sft is not None else "") + gkd_text
                                 + (": the student's own capacity keeps it more than 15% from the teacher, whatever the"
                                    " method." if limit else ": at this size a student can get within 15% of the "
                                    "teacher; what the methods lose is their training budget or their signal.")})

@@ -23,7 +23,7 @@ def test_smoke_recipe_runs_every_stage_and_reports_every_row(smoke_run):
     nodes = stage_graph(recipe, out)
     assert {n.name for n in nodes} >= {"data", "tokenizer", "teacher.t0", "gkd.s0", "gkd.s1", "rl_sweep.s1",
                                        "test.s1", "closed_loop.s0", "closed_loop_reference", "sft_long.s0",
-                                       "gkd_lr.s0.lr0.003", "test_controls"}
+                                       "gkd_long.s0", "gkd_lr.s0.lr0.003", "test_controls"}
     for node in nodes:
         marker = out / "stages" / f"{node.name}.json"
         assert marker.is_file(), node.name
@@ -72,7 +72,7 @@ def test_smoke_recipe_runs_every_stage_and_reports_every_row(smoke_run):
         | {(n, s) for n in STUDENT_ROWS for s in recipe.student_seeds})
     expert = closed["aggregate"]["expert"]
     assert expert["collision_rate"]["mean"] == 0 and expert["progress"]["mean"] == pytest.approx(1.0)
-    assert {r["name"] for r in on_disk["controls"]["rows"]} == {"sft_long", "gkd_best_lr", "rl_best_lr",
+    assert {r["name"] for r in on_disk["controls"]["rows"]} == {"sft_long", "gkd_long", "gkd_best_lr", "rl_best_lr",
                                                                 "sft_student_best_lr"}
     assert set(on_disk["stage_seconds"]) == {n.name for n in nodes} and on_disk["wall_seconds"] > 0
     tok_stage = json.loads((out / "stages" / "tokenizer.json").read_text())
@@ -98,7 +98,8 @@ def test_smoke_recipe_runs_every_stage_and_reports_every_row(smoke_run):
     for png in ("qualitative.png", "training_curves.png", "checkpoint_sweep.png", "closed_loop.png"):
         assert (out / png).stat().st_size > 1000, png
     # every trained model has per-epoch checkpoints that were swept on val
-    for stage in ("teacher_sweep.t0", "gkd_sweep.s0", "rl_sweep.s1", "sft_student_sweep.s1", "sft_long_sweep.s0"):
+    for stage in ("teacher_sweep.t0", "gkd_sweep.s0", "rl_sweep.s1", "sft_student_sweep.s1", "sft_long_sweep.s0",
+                  "gkd_long_sweep.s0"):
         assert len(on_disk["sweeps"][stage]["rows"]) == 2
     # the seeds differ: another student initialisation and data order
     from safetensors.torch import load_file
@@ -276,6 +277,22 @@ def test_findings_from_known_numbers():
     # GKD worse than RL: the ordering does not hold
     rows2 = [dict(r) for r in rows if r["name"] != "rl"] + [_row("rl", s, 1.05) for s in range(3)]
     assert {f["id"]: f for f in findings(aggregate(rows2, METRICS), rows2, sweeps)}["ordering"]["holds"] is False
+
+
+def test_capacity_finding_with_both_long_runs():
+    """The capacity control's sentence: SFT and GKD for the teacher's budget, each against the teacher."""
+    from distill.report import METRICS, aggregate, findings
+
+    rows = [_row("teacher", 0, 1.0), _row("gkd", 0, 1.6), _row("sft_student", 0, 1.8)]
+    controls = {"rows": [_row("sft_long", 0, 1.5), _row("gkd_long", 0, 1.3)], "best_lr": None}
+    facts = {f["id"]: f for f in findings(aggregate(rows, METRICS), rows, {}, controls=controls,
+                                          primary_teacher={"stp3_l2_avg": 1.0})}
+    cap = facts["capacity"]
+    assert cap["holds"] is False and cap["capacity_gap"] == pytest.approx(0.5)
+    assert cap["gkd_long_gap"] == pytest.approx(0.3)
+    assert "reaches 1.500 m, +50% against the teacher's 1.000 m (the short SFT student: 1.800 m)" in cap["text"]
+    assert "GKD for as long (the teacher's examples and epochs, from the warm-up) reaches 1.300 m, +30% (the short " \
+           "GKD run of the same seed: 1.600 m)" in cap["text"]
 
 
 def _closed_row(name, seed, displacement, open_loop, col=0.25):
