@@ -149,6 +149,12 @@ class Recipe:
     def primary_teacher_seed(self) -> int:
         return self.teacher_seeds[0]
 
+    @property
+    def control_rows(self) -> tuple[str, ...]:
+        """The rows ``test_controls`` scores (a stage field: a folder scored with other rows is not reused)."""
+        rows = ("sft_long", "gkd_long") if self.capacity_control else ()
+        return rows + (tuple(f"{m}_best_lr" for m in METHODS) if self.lr_sweep else ())
+
 
 RECIPES = {
     "mini": Recipe(name="mini", num_train=2000, num_val=128, num_test=256, max_objects=12,
@@ -189,7 +195,8 @@ STAGE_FIELDS = {
     "sft_long": _SFT_LONG, "sft_long_sweep": _SFT_LONG + _EVAL, "gkd_long": _DISTILLED, "gkd_long_sweep": _DISTILLED,
     "gkd_lr": _DISTILLED, "gkd_lr_sweep": _DISTILLED,
     "rl_lr": _DISTILLED, "rl_lr_sweep": _DISTILLED, "sft_student_lr": _SFT_STUDENT,
-    "sft_student_lr_sweep": _SFT_STUDENT + _EVAL, "test_controls": _DISTILLED + _SFT_LONG + ("lr_sweep",),
+    "sft_student_lr_sweep": _SFT_STUDENT + _EVAL,
+    "test_controls": _DISTILLED + _SFT_LONG + ("lr_sweep", "control_rows"),
 }
 STAGES = ("data", "tokenizer", "teacher", "teacher_sweep", "student_init", "gkd", "gkd_sweep", "rl", "rl_sweep",
           "sft_student", "sft_student_sweep", "test", "closed_loop", "closed_loop_reference", "sft_long",

@@ -258,14 +258,17 @@ def _control_findings(agg: dict, controls: dict | None, teacher_l2, sweeps: dict
                 gkd_text = (f"; GKD for as long (the teacher's examples and epochs, from the warm-up) reaches "
                             f"{_num(gkd_l2)} m" + (f", {100 * gkd_gap:+.0f}%" if gkd_gap is not None else "")
                             + (f" (the short GKD run of the same seed: {gkd_short:.3f} m)" if gkd_short else ""))
+            best_gap = min(g for g in (gap, gkd_gap) if g is not None)
+            limit = best_gap > 0.15
             out.append({"id": "capacity", "holds": not limit, "capacity_gap": gap, "gkd_long_gap": gkd_gap,
                         "text": f"Capacity control: the student trained on the ground truth for as long as the "
                                 f"teacher (the same examples and steps) reaches {l2:.3f} m, {100 * gap:+.0f}% against "
                                 f"the teacher's {teacher_l2:.3f} m"
                                 + (f" (the short SFT student: {sft:.3f} m)" if sft is not None else "") + gkd_text
-                                + (": the student's own capacity keeps it more than 15% from the teacher, whatever the"
-                                   " method." if limit else ": at this size a student can get within 15% of the "
-                                   "teacher; what the methods lose is their training budget or their signal.")})
+                                + (": with the teacher's whole budget no run of this student comes within 15% of the "
+                                   "teacher (the closest: " + f"{100 * best_gap:+.0f}%)." if limit else
+                                   ": at this size a student can get within 15% of the teacher; what the methods "
+                                   "lose is their training budget or their signal.")})
     best = controls.get("best_lr")
     if best:
         parts, at_best, val = [], {}, {}

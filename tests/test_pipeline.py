@@ -292,7 +292,13 @@ def test_capacity_finding_with_both_long_runs():
     assert cap["gkd_long_gap"] == pytest.approx(0.3)
     assert "reaches 1.500 m, +50% against the teacher's 1.000 m (the short SFT student: 1.800 m)" in cap["text"]
     assert "GKD for as long (the teacher's examples and epochs, from the warm-up) reaches 1.300 m, +30% (the short " \
-           "GKD run of the same seed: 1.600 m)" in cap["text"]
+           "GKD run of the same seed: 1.600 m): with the teacher's whole budget no run of this student comes within " \
+           "15% of the teacher (the closest: +30%)." in cap["text"]
+    # GKD for as long within 15%: the control holds, whatever SFT reached
+    controls["rows"][1] = _row("gkd_long", 0, 1.1)
+    cap = {f["id"]: f for f in findings(aggregate(rows, METRICS), rows, {}, controls=controls,
+                                        primary_teacher={"stp3_l2_avg": 1.0})}["capacity"]
+    assert cap["holds"] is True and "can get within 15% of the teacher" in cap["text"]
 
 
 def _closed_row(name, seed, displacement, open_loop, col=0.25):
