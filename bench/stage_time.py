@@ -11,17 +11,19 @@ with the same settings as ``--section.field=value`` overrides; keys the tree's c
 repository, e.g. ``git archive <commit> | tar -x -C /tmp/before``. Within a round the order
 alternates per stage (this tree first, then the baseline first for the next stage), so drift in the
 machine's speed falls on both; ``--parallel`` runs the two at the same time instead (one core each,
-for a VM whose speed drifts with its host's load). Extra ``--section.field=value`` arguments go to every run (e.g. fewer
-steps). Reported per run: the wall seconds of the process (start-up, data, checkpoints included),
+for a VM whose speed drifts with its host's load). Extra ``--section.field=value`` arguments go to
+every run (e.g. fewer steps). Reported per run: the wall seconds of the process (start-up, data, checkpoints included),
 the mean logged step time, and the last logged loss, which must agree between the trees where the
 change is meant to leave results as they were. Prints a table and last one JSON line.
 """
 import argparse
+import functools
 import json
 import os
 import platform
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -30,6 +32,7 @@ import _common  # also puts the repository root on sys.path
 HERE = Path(_common.__file__).resolve().parent.parent
 
 
+@functools.lru_cache(maxsize=None)
 def _tree_fields(tree: Path) -> dict[str, set[str] | None]:
     """``{section: field names}`` of the tree's RunConfig (None for a top-level field), read in a child."""
     code = ("import dataclasses, json, typing; from distill.config import RunConfig; "
@@ -104,8 +107,9 @@ def finish(tree: Path, out: Path, started: tuple, end: float) -> dict:
         raise SystemExit(f"{tree}: train.py failed ({code}):\n{tail}")
     with open(out / "metrics.jsonl") as f:
         steps = [row for row in map(json.loads, f) if "t_step" in row]
-    return {"seconds": seconds, "steps": len(steps), "step_s": sum(s["t_step"] for s in steps) / max(len(steps), 1),
-            "steps_s": sum(s["t_step"] for s in steps), "rollout_s": sum(s.get("t_rollout") or 0.0 for s in steps),
+    steps_s = sum(s["t_step"] for s in steps)
+    return {"seconds": seconds, "steps": len(steps), "step_s": steps_s / max(len(steps), 1), "steps_s": steps_s,
+            "rollout_s": sum(s.get("t_rollout") or 0.0 for s in steps),
             "last_loss": steps[-1]["loss"] if steps else None, "dropped": dropped}
 
 
@@ -122,7 +126,6 @@ def main(argv=None):
     bad = [a for a in extra if not (a.startswith("--") and "=" in a)]
     if bad:
         p.error(f"unrecognised arguments {bad}: extra arguments must look like --section.field=value")
-    import tempfile
     work = Path(args.work or tempfile.mkdtemp(prefix="bench_stage_time_"))
     trees = {"this tree": HERE}
     if args.baseline:

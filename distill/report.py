@@ -248,7 +248,6 @@ def _control_findings(agg: dict, controls: dict | None, teacher_l2, sweeps: dict
         sft = (agg.get("sft_student", {}).get("stp3_l2_avg") or {}).get("mean")
         if l2 is not None:
             gap = (l2 - teacher_l2) / teacher_l2
-            limit = gap > 0.15
             gkd_row = next((r for r in controls.get("rows", []) if r["name"] == "gkd_long"), None)
             gkd_l2 = _get(gkd_row, METRICS["stp3_l2_avg"][0]) if gkd_row else None
             gkd_gap = (gkd_l2 - teacher_l2) / teacher_l2 if gkd_l2 is not None else None
@@ -327,8 +326,8 @@ def _grad_norm_finding(out: Path) -> dict | None:
     stats = {}
     for name in ("gkd", "rl", "sft_student"):
         norms, clipped = [], 0
-        for run in sorted((out / name).glob("s[0-9]*")) if (out / name).is_dir() else []:
-            if "_lr" in run.name or not (run / "run_config.json").is_file():
+        for run in _seed_runs(out, name):
+            if not (run / "run_config.json").is_file():
                 continue
             clip = json.loads((run / "run_config.json").read_text())["train"].get("grad_clip")
             for row in _load_curve(run):
@@ -390,6 +389,12 @@ def _closed_finding(closed: dict) -> dict | None:
 
 
 # ---- figures -----------------------------------------------------------------------------------
+def _seed_runs(out: Path, name: str) -> list[Path]:
+    """The run folders of row ``name`` at the shared learning rate, one per seed (``s0``, ``t1``, ...)."""
+    runs = sorted((out / name).glob("[st][0-9]*")) if (out / name).is_dir() else []
+    return [r for r in runs if "_lr" not in r.name]
+
+
 def _load_curve(run_dir: Path) -> list[dict]:
     path = run_dir / "metrics.jsonl"
     if not path.is_file():
@@ -439,8 +444,7 @@ def _figures(out: Path, recipe, sweeps: dict, results: dict) -> tuple[list[str],
     FigureCanvasAgg(fig)
     ax_loss, ax_kl = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
     for name in ("teacher", "student_init", "gkd", "rl", "sft_student"):
-        runs = sorted((out / name).glob("[st][0-9]*")) if (out / name).is_dir() else []
-        for k, run in enumerate(r for r in runs if "_lr" not in r.name):
+        for k, run in enumerate(_seed_runs(out, name)):
             curve = _load_curve(run)
             if not curve:
                 continue
