@@ -34,7 +34,7 @@ Deliberate deviations from HF:
      query axis (no K/V repeat); on CPU the cached path multiplies by transposed weight copies
      kept in the rollout cache's ``scratch`` (one rollout's lifetime), as MKL's skinny x @ W^T is
      ~1.7x slower. In fp32 inference on the CPU the cached forward is fused further
-     (``Attention._forward_cached_cpu``; bit-identical floats, tests/test_rollout.py): one matmul
+     (``DecoderLayer._forward_cached_cpu``; bit-identical floats, tests/test_rollout.py): one matmul
      for q, k, v and one for gate and up (concatenated transposed weights: the same columns),
      q and k normalised and rotated as one block of heads, and the mask in SDPA's additive form
      built once per forward (``KVCache.sdpa_mask``; a shared-prefix block runs ``is_causal``).
@@ -126,8 +126,6 @@ class Attention(nn.Module):
     def forward(self, x, cos, sin, mask, cache=None):
         B, T, _ = x.shape
         scratch = getattr(cache, "scratch", None)
-        if _fast_cached(x, scratch, cache):
-            return self._forward_cached_cpu(x, cos, sin, cache, scratch)
         q, k, v = (_decode_linear(self.q_proj, x, scratch), _decode_linear(self.k_proj, x, scratch),
                    _decode_linear(self.v_proj, x, scratch))
         q = self.q_norm(q.view(B, T, self.n_heads, self.head_dim)).transpose(1, 2)  # (B, Hq, T, D)
@@ -160,37 +158,6 @@ class Attention(nn.Module):
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=is_causal, enable_gqa=gqa)
         return y.transpose(1, 2).reshape(B, T, self.n_heads * self.head_dim)  # (B, T, Hq * D)
 
-    def _forward_cached_cpu(self, x, cos, sin, cache, scratch: dict) -> torch.Tensor:
-        """The cached forward on a fp32 CPU model in inference: the same math and the same float
-        results as the module path (fused matmuls give bit-identical columns; tests/test_rollout.py),
-        in fewer kernels: one matmul for q, k and v against a transposed concatenated weight, q
-        and k normalised and rotated as one block of heads, and the mask in SDPA's own additive
-        form, built once per forward for every layer (``KVCache.sdpa_mask``)."""
-        B, T, _ = x.shape
-        Hq, Hkv, D = self.n_heads, self.n_kv, self.head_dim
-        w = scratch.get(self)
-        if w is None:
-            qkv_w = torch.cat([self.q_proj.weight, self.k_proj.weight, self.v_proj.weight]).detach()
-            qkv_b = (None if self.q_proj.bias is None else
-                     torch.cat([self.q_proj.bias, self.k_proj.bias, self.v_proj.bias]).detach())
-            norm_w = torch.cat([self.q_norm.weight.detach().expand(Hq, D),
-                                self.k_norm.weight.detach().expand(Hkv, D)])  # (Hq + Hkv, D)
-            w = scratch[self] = (qkv_w.t().contiguous(), qkv_b, norm_w, self.q_norm.eps)
-        qkv_t, qkv_b, norm_w, eps = w
-        qkv = x @ qkv_t  # (B, T, (Hq + 2 Hkv) D)
-        if qkv_b is not None:
-            qkv = qkv + qkv_b
-        qkv = qkv.view(B, T, Hq + 2 * Hkv, D)
-        qk = F.rms_norm(qkv[:, :, :Hq + Hkv], (D,), None, eps) * norm_w  # (B, T, Hq + Hkv, D)
-        cos, sin = cos.transpose(1, 2), sin.transpose(1, 2)  # (B, T, 1, D)
-        qk = qk * cos + _rotate_half(qk) * sin
-        q = qk[:, :, :Hq].transpose(1, 2)  # (B, Hq, T, D)
-        k = qk[:, :, Hq:].transpose(1, 2)  # (B, Hkv, T, D)
-        v = qkv[:, :, Hq + Hkv:].transpose(1, 2)  # (B, Hkv, T, D)
-        k, v, mask = cache.update(self.layer_idx, k, v)  # (B, Hkv, S, D)
-        mask, is_causal = cache.sdpa_mask(q.dtype) if hasattr(cache, "sdpa_mask") else (mask, False)
-        return _decode_linear(self.o_proj, self._attend(q, k, v, mask, is_causal, T), scratch)
-
 
 class MLP(nn.Module):
     def __init__(self, cfg: Qwen3Config) -> None:
@@ -200,12 +167,6 @@ class MLP(nn.Module):
         self.down_proj = nn.Linear(cfg.intermediate_size, cfg.hidden_size, bias=False)
 
     def forward(self, x: torch.Tensor, scratch: dict | None = None) -> torch.Tensor:
-        if _fast_cached(x, scratch):
-            w = scratch.get(self)
-            if w is None:  # gate and up as one transposed (H, 2 I) weight: one matmul, bit-identical columns
-                w = scratch[self] = torch.cat([self.gate_proj.weight, self.up_proj.weight]).detach().t().contiguous()
-            gate, up = (x @ w).chunk(2, dim=-1)
-            return _decode_linear(self.down_proj, F.silu(gate) * up, scratch)
         h = F.silu(_decode_linear(self.gate_proj, x, scratch)) * _decode_linear(self.up_proj, x, scratch)
         return _decode_linear(self.down_proj, h, scratch)
 
@@ -221,8 +182,59 @@ class DecoderLayer(nn.Module):
         self.post_attention_layernorm = RMSNorm(cfg.hidden_size, cfg.rms_norm_eps)
 
     def forward(self, x, cos, sin, mask, cache=None):
+        scratch = getattr(cache, "scratch", None)
+        if _fast_cached(x, scratch, cache):
+            return self._forward_cached_cpu(x, cos, sin, cache, scratch)
         x = x + self.self_attn(self.input_layernorm(x), cos, sin, mask, cache)
-        return x + self.mlp(self.post_attention_layernorm(x), getattr(cache, "scratch", None))
+        return x + self.mlp(self.post_attention_layernorm(x), scratch)
+
+    def _fused_weights(self) -> tuple:
+        """The fused path's weights, derived once per rollout (kept in the cache's scratch): q, k, v
+        as one transposed (H, (Hq + 2 Hkv) D) weight and its bias, the q and k norm weights as one
+        (Hq + Hkv, D) block, o_proj transposed and its bias, gate and up as one transposed (H, 2 I)
+        weight, down_proj transposed. Concatenated weights give bit-identical columns."""
+        a, mlp = self.self_attn, self.mlp
+        qkv_w = torch.cat([a.q_proj.weight, a.k_proj.weight, a.v_proj.weight]).detach()
+        qkv_b = (None if a.q_proj.bias is None else
+                 torch.cat([a.q_proj.bias, a.k_proj.bias, a.v_proj.bias]).detach())
+        norm_w = torch.cat([a.q_norm.weight.detach().expand(a.n_heads, a.head_dim),
+                            a.k_norm.weight.detach().expand(a.n_kv, a.head_dim)])  # (Hq + Hkv, D)
+        o_b = None if a.o_proj.bias is None else a.o_proj.bias.detach()
+        gate_up = torch.cat([mlp.gate_proj.weight, mlp.up_proj.weight]).detach()
+        return (qkv_w.t().contiguous(), qkv_b, norm_w, a.o_proj.weight.detach().t().contiguous(), o_b,
+                gate_up.t().contiguous(), mlp.down_proj.weight.detach().t().contiguous())
+
+    def _forward_cached_cpu(self, x, cos, sin, cache, scratch: dict) -> torch.Tensor:
+        """The block's cached forward on a fp32 CPU model in inference: the module path's math and
+        float results (tests/test_rollout.py) in fewer kernels and one Python frame: one matmul for
+        q, k and v and one for gate and up against transposed concatenated weights, q and k
+        normalised and rotated as one block of heads, the mask in SDPA's additive form built once
+        per forward for every layer (``KVCache.sdpa_mask``), and no sub-module calls (their Python
+        overhead is most of a small model's decode step). The norm weights are read from the
+        modules at each call (under FSDP they exist unsharded only inside this forward)."""
+        a = self.self_attn
+        B, T, _ = x.shape
+        Hq, Hkv, D = a.n_heads, a.n_kv, a.head_dim
+        w = scratch.get(self)
+        if w is None:
+            w = scratch[self] = self._fused_weights()
+        qkv_t, qkv_b, norm_w, o_t, o_b, gate_up_t, down_t = w
+        n1, n2 = self.input_layernorm, self.post_attention_layernorm
+        qkv = F.rms_norm(x, n1.weight.shape, n1.weight, n1.eps) @ qkv_t  # (B, T, (Hq + 2 Hkv) D)
+        if qkv_b is not None:
+            qkv = qkv + qkv_b
+        qkv = qkv.view(B, T, Hq + 2 * Hkv, D)
+        qk = F.rms_norm(qkv[:, :, :Hq + Hkv], (D,), None, a.q_norm.eps) * norm_w  # (B, T, Hq + Hkv, D)
+        cos, sin = cos.transpose(1, 2), sin.transpose(1, 2)  # (B, T, 1, D)
+        qk = qk * cos + _rotate_half(qk) * sin
+        q = qk[:, :, :Hq].transpose(1, 2)  # (B, Hq, T, D)
+        k, v, mask = cache.update(a.layer_idx, qk[:, :, Hq:].transpose(1, 2),
+                                  qkv[:, :, Hq + Hkv:].transpose(1, 2))  # (B, Hkv, S, D)
+        mask, is_causal = cache.sdpa_mask(q.dtype) if hasattr(cache, "sdpa_mask") else (mask, False)
+        y = a._attend(q, k, v, mask, is_causal, T) @ o_t  # (B, T, H)
+        x = x + (y if o_b is None else y + o_b)
+        gate, up = (F.rms_norm(x, n2.weight.shape, n2.weight, n2.eps) @ gate_up_t).chunk(2, dim=-1)
+        return x + (F.silu(gate) * up) @ down_t
 
 
 class CausalLM(nn.Module):

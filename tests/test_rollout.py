@@ -1,6 +1,7 @@
 """rollout.generate: HF greedy parity (S1), batch invariance (S4), teacher-forced logprobs (S6),
 EOS/masks, seeding, and the sampling distributions (exact enumeration + chi-square on fakes)."""
 import ast
+import dataclasses
 import math
 import pathlib
 
@@ -698,8 +699,14 @@ def test_fused_cpu_path_is_bit_identical_to_the_module_path(monkeypatch):
     same floats as the plain module path (``distill.model.FUSED_CPU_DECODE`` off)."""
     import distill.model
 
-    for tied, kv in ((True, 2), (False, 1), (True, 4)):
+    for tied, kv, bias in ((True, 2, False), (False, 1, False), (True, 4, False), (True, 2, True)):
         model = tiny_model(seed=24, tied=tied, kv=kv)
+        if bias:  # attention biases (Qwen3's attention_bias), random so that they count
+            model = CausalLM(dataclasses.replace(model.config, attention_bias=True), seed=24).eval()
+            with torch.no_grad():
+                for name, prm in model.named_parameters():
+                    if name.endswith("bias"):
+                        prm.normal_(0.0, 0.5, generator=torch.Generator().manual_seed(len(name)))
         ids = torch.randint(0, VOCAB, (3, 20), generator=torch.Generator().manual_seed(24))
         valid = torch.ones(3, 20, dtype=torch.bool)
         valid[1, :5], valid[2, :11] = False, False
