@@ -16,6 +16,10 @@ Figures (same process, same weights, same prompts: 8 ragged left-padded prompts 
       (the default) / without (``share_prefix=False``), and with ``--baseline DIR`` (a source tree of an
       older commit, e.g. ``git archive HEAD | tar -x -C DIR``) the same rollouts through that tree's
       ``rollout`` and ``distill/model.py`` in this process, with whether its tokens are identical.
+  SD  with ``--baseline``: one cached decode step (B 8, a 700-token context) of this tree's model and of
+      the baseline's, same weights, 30 interleaved rounds of 50 steps: the median of the per-round
+      ratios baseline / ours, and whether the logits are identical (the decode forward alone, which the
+      rollout-level S7 cannot resolve below ~10% on a noisy machine).
   BW  decode step time at context ~C and the achieved memory bandwidth
       (weight bytes + KV bytes read per step) / step time; on a GPU with a known peak, the
       utilisation (G1: >= 50% at batch 8 and 64, context ~1.3k).
@@ -25,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 
 import torch
@@ -89,6 +94,46 @@ def load_baseline(root):
     path = os.path.join(root, "distill", "model.py")
     exec(compile(open(path).read(), path, "exec"), model_mod.__dict__)
     return pkg.generate, model_mod.CausalLM
+
+
+def decode_step_ab(models, caches, vocab, device, *, batch=8, context=700, rounds=30, steps=50):
+    """SD: {name: per-round mean seconds of one cached decode step} for ``models`` (name -> model)
+    with their own cache classes (``caches``), interleaved round by round (the order alternates),
+    after a prefill of the same random ``context`` tokens; and whether every model's logits equal
+    the first's."""
+    g = torch.Generator().manual_seed(11)
+    ids = torch.randint(1, vocab, (batch, context), generator=g).to(device)
+    tok = torch.randint(1, vocab, (batch, 1), generator=g).to(device)
+    pos = torch.arange(context, device=device).expand(batch, context)
+    steps_fn, logits = {}, {}
+    with torch.inference_mode():
+        for name, model in models.items():
+            layers, kv, dim = model.kv_layout()
+            p = next(model.parameters())
+            cache = caches[name](layers, batch, context + 1, kv, dim, dtype=p.dtype, device=device)
+            cache.open(torch.ones(batch, context, dtype=torch.bool, device=device))
+            model.forward_cached(ids, pos, cache, last_only=True)
+
+            def step(model=model, cache=cache):
+                cache.length = context  # the same step again: the slot after the prefill
+                cache.open_decode()
+                return model.forward_cached(tok, pos[:, -1:] + 1, cache)
+            logits[name] = step().clone()
+            steps_fn[name] = step
+        names = list(models)
+        times = {k: [] for k in names}
+        for r in range(rounds):
+            for name in (names if r % 2 == 0 else names[::-1]):
+                for _ in range(3):
+                    steps_fn[name]()
+                sync(device)
+                t0 = time.perf_counter()
+                for _ in range(steps):
+                    steps_fn[name]()
+                sync(device)
+                times[name].append((time.perf_counter() - t0) / steps)
+    first = logits[names[0]]
+    return times, all(torch.equal(first, v) for v in logits.values())
 
 
 def gpt_driver_prompts(n, vocab, seed, shared=250, lo=250, hi=450):
@@ -204,6 +249,20 @@ def main():
         else:
             s7[mode] = f"vs no sharing {line}"
         rows.append((f"S7 {mode} B8 GPT-Driver-length, ours / baseline", s7[mode], ">= 2x"))
+    if args.baseline:  # SD: the decode forward alone, this tree against the baseline
+        import statistics
+
+        from rollout import KVCache
+        base_cache = sys.modules["baseline_rollout"].kv_cache.KVCache
+        times, same = decode_step_ab({"ours": model, "baseline": base_model}, {"ours": KVCache, "baseline": base_cache},
+                                     vocab, device)
+        ratio = statistics.median(b / o for b, o in zip(times["baseline"], times["ours"]))
+        res.update(SD_step_ms=statistics.median(times["ours"]) * 1e3,
+                   SD_baseline_step_ms=statistics.median(times["baseline"]) * 1e3, SD_vs_baseline=ratio,
+                   SD_identical_logits=same)
+        rows.append(("SD decode step B8 ctx 700, baseline / ours (median of 30 rounds)",
+                     f"{ratio:.3f}x ({res['SD_baseline_step_ms']:.2f} / {res['SD_step_ms']:.2f} ms; "
+                     f"logits identical: {same})", "-"))
     if args.only_s7:
         print_figures(f"sampler benchmark (S7): {res['device']}, preset {args.preset}, threads {res['threads']}",
                       rows, 60)

@@ -565,12 +565,17 @@ def stage_graph(recipe: Recipe, out: Path, log=print) -> list[Node]:
             add(sweep_tag, (tag,), sweep(tag, f"{name}/s{s0}_lr{lr:g}"))
             control_deps.append(sweep_tag)
     if recipe.lr_sweep:
-        def best_lr_checkpoint(r, name):
-            """The method's best learning rate on val (its chosen checkpoint's val L2), test checkpoint."""
+        def lr_candidates(r, name):
+            """(learning rate, its val sweep's result) for each rate the method ran at, in rate order."""
             cands = [(recipe.student_lr, r[f"{name}_sweep.s{s0}"])]
             cands += [(lr, r[f"{name}_lr_sweep.s{s0}.lr{lr:g}"]) for lr in recipe.lr_sweep]
-            lr, res = min(cands, key=lambda c: (c[1]["best_format_error_rate"] > 0.5, c[1]["best_stp3_l2_avg"]
-                                                if c[1]["best_stp3_l2_avg"] is not None else float("inf")))
+            return sorted(cands, key=lambda c: c[0])
+
+        def best_lr_checkpoint(r, name):
+            """The method's best learning rate on val (its chosen checkpoint's val L2), test checkpoint."""
+            lr, res = min(lr_candidates(r, name),
+                          key=lambda c: (c[1]["best_format_error_rate"] > 0.5, c[1]["best_stp3_l2_avg"]
+                                         if c[1]["best_stp3_l2_avg"] is not None else float("inf")))
             return lr, str(out / res["best"])
         for name in METHODS:
             control_deps.append(f"{name}_sweep.s{s0}")
@@ -581,6 +586,10 @@ def stage_graph(recipe: Recipe, out: Path, log=print) -> list[Node]:
             res = test_rows(r, {row: fn(r) for row, fn in control_tests.items()})
             if recipe.lr_sweep:
                 res["best_lr"] = {name: best_lr_checkpoint(r, name)[0] for name in METHODS}
+                res["val_per_lr"] = {name: [{"lr": lr, "shared": lr == recipe.student_lr,
+                                             "stp3_l2_avg": c["best_stp3_l2_avg"],
+                                             "format_error_rate": c["best_format_error_rate"]}
+                                            for lr, c in lr_candidates(r, name)] for name in METHODS}
             return res
         add("test_controls", tuple(dict.fromkeys(control_deps)), test_controls)
     return nodes

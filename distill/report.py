@@ -275,7 +275,7 @@ def _control_findings(agg: dict, controls: dict | None, teacher_l2, sweeps: dict
             row = next((r for r in controls["rows"] if r["name"] == f"{m}_best_lr"), None)
             l2 = at_best[m] = _get(row, METRICS["stp3_l2_avg"][0]) if row else None
             paper = (agg.get(m, {}).get("stp3_l2_avg") or {}).get("values", [None])[0]
-            val[m] = _lr_val(sweeps or {}, m)
+            val[m] = _lr_val((controls.get("val_per_lr") or {}).get(m, []))
             tried = ", ".join(val[m])
             parts.append(f"{_TITLES[m]} lr {lr:g}: {_num(l2)} m (at the shared lr: {_num(paper)} m"
                          + (f"; val per lr: {tried}" if tried else "") + ")")
@@ -288,26 +288,13 @@ def _control_findings(agg: dict, controls: dict | None, teacher_l2, sweeps: dict
     return out
 
 
-def _lr_val(sweeps: dict, method: str) -> list[str]:
-    """``["3e-4: 1.832", "1e-3 (shared): 2.143", "3e-3: collapsed (100% format errors)"]`` for one method.
-
-    The shared rate's sweep is ``{method}_sweep.s<k>`` of the lowest student seed; the others are
-    ``{method}_lr_sweep.s<k>.lr<lr>``; each entry is its best checkpoint's val ST-P3 L2.
-    """
-    seeds = sorted(int(k.rsplit(".s", 1)[1]) for k in sweeps if k.startswith(f"{method}_sweep.s"))
-    if not seeds:
-        return []
-    s0 = seeds[0]
-    cands = [(None, sweeps[f"{method}_sweep.s{s0}"])]
-    prefix = f"{method}_lr_sweep.s{s0}.lr"
-    cands += [(float(k[len(prefix):]), v) for k, v in sweeps.items() if k.startswith(prefix)]
-    if len(cands) < 2:
-        return []
-    shared = cands[0][1].get("fields", {}).get("student_lr")
+def _lr_val(per_lr: list[dict]) -> list[str]:
+    """``["3e-4: 1.832", "1e-3 (shared): 2.143", "3e-3: collapsed (100% format errors)"]`` for one
+    method, from ``test_controls``' ``val_per_lr`` (each rate's best checkpoint on val)."""
     out = []
-    for lr, res in sorted(cands, key=lambda c: c[0] if c[0] is not None else (shared or 0.0)):
-        name = f"{shared:g} (shared)" if lr is None and shared is not None else "shared" if lr is None else f"{lr:g}"
-        fmt, l2 = res.get("best_format_error_rate"), res.get("best_stp3_l2_avg")
+    for c in per_lr:
+        name = f"{c['lr']:g}" + (" (shared)" if c["shared"] else "")
+        fmt, l2 = c["format_error_rate"], c["stp3_l2_avg"]
         if l2 is None or (fmt is not None and fmt >= COLLAPSE_RATE):
             out.append(f"{name}: collapsed ({100 * (fmt or 1.0):.0f}% format errors at its best checkpoint)")
         else:
@@ -587,7 +574,7 @@ def write_report(out: Path, recipe, results: dict, *, wall_seconds: float | None
     if "test_controls" in results:
         crows = [{"name": _split(k)[0], "seed": _split(k)[1], "title": _TITLES.get(_split(k)[0], k),
                   **{f: m.get(f) for f in _KEYS}} for k, m in results["test_controls"]["rows"].items()]
-        controls = {"rows": crows, "best_lr": results["test_controls"].get("best_lr")}
+        controls = {"rows": crows, **{k: results["test_controls"].get(k) for k in ("best_lr", "val_per_lr")}}
     primary = next((r for r in rows if r["name"] == "teacher" and r["seed"] == recipe.primary_teacher_seed), None)
     facts = findings(agg, rows, sweeps, closed, controls,
                      {"stp3_l2_avg": _get(primary, METRICS["stp3_l2_avg"][0])} if primary else None)

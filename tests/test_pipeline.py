@@ -59,6 +59,13 @@ def test_smoke_recipe_runs_every_stage_and_reports_every_row(smoke_run):
     for name in ("gkd", "rl", "sft_student"):  # the val result of every learning rate, the shared one included
         tried = facts["lr_sweep"]["val_per_lr"][name]
         assert len(tried) == 1 + len(recipe.lr_sweep) and sum("(shared)" in t for t in tried) == 1
+        # test_controls records each rate's val result: the shared rate's is the main sweep's
+        per_lr = json.loads((out / "stages" / "test_controls.json").read_text())["val_per_lr"][name]
+        shared = json.loads((out / "stages" / f"{name}_sweep.s{recipe.student_seeds[0]}.json").read_text())
+        assert [c["lr"] for c in per_lr] == sorted((recipe.student_lr,) + recipe.lr_sweep)
+        assert [c for c in per_lr if c["shared"]] == [{"lr": recipe.student_lr, "shared": True,
+                                                       "stp3_l2_avg": shared["best_stp3_l2_avg"],
+                                                       "format_error_rate": shared["best_format_error_rate"]}]
         assert facts["grad_norm"]["grad_norm"][name]["logged_steps"] > 0
     for f in on_disk["findings"]:
         assert f["text"] and f["holds"] in (True, False, None)
