@@ -2,8 +2,11 @@
 
 ``python -m distill.pipeline --recipe mini --out runs/mini`` (the README's ``make mini``) runs each
 stage once (a second invocation reuses every finished stage that ran with the same values of the
-recipe fields it depends on, ``STAGE_FIELDS``, and refuses a folder whose stages disagree; a killed
-training stage resumes from its latest checkpoint, and its reported time is the sum of its attempts).
+recipe fields it depends on, ``STAGE_FIELDS``, and on the same results of the stages it depends on,
+whose digests its marker records; it refuses a folder whose stages disagree on the fields, and runs
+a stage again whose dependencies' results changed, e.g. ``test_controls`` once a control row is
+added; a killed training stage resumes from its latest checkpoint, and its reported time is the sum
+of its attempts).
 Stages are named ``<base>.<seed>`` (``gkd.s1``: the GKD student of student seed 1; ``teacher.t0``):
 
   1. ``data``: synthetic GPT-Driver scenes (``planning_eval.synthetic``): train / val / test.
@@ -73,6 +76,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import os
 import subprocess
@@ -149,12 +153,6 @@ class Recipe:
     def primary_teacher_seed(self) -> int:
         return self.teacher_seeds[0]
 
-    @property
-    def control_rows(self) -> tuple[str, ...]:
-        """The rows ``test_controls`` scores (a stage field: a folder scored with other rows is not reused)."""
-        rows = ("sft_long", "gkd_long") if self.capacity_control else ()
-        return rows + (tuple(f"{m}_best_lr" for m in METHODS) if self.lr_sweep else ())
-
 
 RECIPES = {
     "mini": Recipe(name="mini", num_train=2000, num_val=128, num_test=256, max_objects=12,
@@ -196,7 +194,7 @@ STAGE_FIELDS = {
     "gkd_lr": _DISTILLED, "gkd_lr_sweep": _DISTILLED,
     "rl_lr": _DISTILLED, "rl_lr_sweep": _DISTILLED, "sft_student_lr": _SFT_STUDENT,
     "sft_student_lr_sweep": _SFT_STUDENT + _EVAL,
-    "test_controls": _DISTILLED + _SFT_LONG + ("lr_sweep", "control_rows"),
+    "test_controls": _DISTILLED + _SFT_LONG + ("lr_sweep",),
 }
 STAGES = ("data", "tokenizer", "teacher", "teacher_sweep", "student_init", "gkd", "gkd_sweep", "rl", "rl_sweep",
           "sft_student", "sft_student_sweep", "test", "closed_loop", "closed_loop_reference", "sft_long",
@@ -227,27 +225,60 @@ def _check_reuse(marker: Path, result: dict, recipe: Recipe, stage: str) -> None
                          f"settings differ from those of recipe {recipe.name!r} ({shown}); use another --out for it")
 
 
-def _finished(out: Path, name: str, recipe: Recipe) -> dict | None:
+_NOT_OUTPUT = ("seconds", "attempts", "threads", "recipe", "fields", "deps")  # a result's bookkeeping
+
+
+def _digest(result: dict) -> str:
+    """What a stage records of a dependency's result: a hash of what that stage produced (its
+    bookkeeping, such as its time, left out), so that a rerun with the same output changes nothing."""
+    body = {k: v for k, v in result.items() if k not in _NOT_OUTPUT}
+    return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _changed_deps(result: dict, deps: dict | None) -> str | None:
+    """Why a finished stage must run again: its dependencies (``deps``, name -> result) are not the
+    ones it ran on (its marker's ``deps``: other names, or results with another digest); None when
+    they are, when ``deps`` is not given, or for a marker written before markers recorded them."""
+    if deps is None or "deps" not in result:
+        return None
+    now, then = {d: _digest(r) for d, r in deps.items()}, result["deps"]
+    parts = [f"{label}: {', '.join(names)}" for label, names in (
+        ("new", sorted(now.keys() - then.keys())), ("dropped", sorted(then.keys() - now.keys())),
+        ("changed", sorted(d for d in now.keys() & then.keys() if now[d] != then[d]))) if names]
+    return "; ".join(parts) or None
+
+
+def _finished(out: Path, name: str, recipe: Recipe, deps: dict | None = None) -> dict | None:
+    """The stored result of stage ``name``, or None if it has not finished or, given ``deps`` (the
+    results of its dependencies by name), ran on other results of them (``_changed_deps``)."""
     marker = out / "stages" / f"{name}.json"
     if not marker.is_file():
         return None
     with open(marker) as f:
         result = json.load(f)
     _check_reuse(marker, result, recipe, name)
-    return result
+    return None if _changed_deps(result, deps) else result
 
 
-def _stage(out: Path, name: str, fn, log, recipe: Recipe) -> dict:
+def _stage(out: Path, name: str, fn, log, recipe: Recipe, deps: dict | None = None) -> dict:
     """Run ``fn`` once: its result is stored in ``out/stages/<name>.json`` with the recipe fields it
-    ran with (``STAGE_FIELDS``), its torch thread count and its wall time, summed over attempts: a
-    running stage records its time so far in ``<name>.attempt.json`` every few seconds, which the
-    next attempt adds to."""
+    ran with (``STAGE_FIELDS``), the digests of its dependencies' results (``deps``, name -> result),
+    its torch thread count and its wall time, summed over attempts: a running stage records its time
+    so far in ``<name>.attempt.json`` every few seconds, which the next attempt adds to. A finished
+    stage is reused while its dependencies' results are those it ran on; otherwise it runs again
+    (e.g. ``test_controls`` once a control row is added), and so, if its result changes, do the
+    stages that depend on it. A training stage that runs again resumes from its run's checkpoints."""
     import threading
 
+    marker = out / "stages" / f"{name}.json"
     result = _finished(out, name, recipe)
     if result is not None:
-        log(f"[{name}] done before ({result['seconds']:.0f} s), reused")
-        return result
+        why = _changed_deps(result, deps)
+        if why is None:
+            log(f"[{name}] done before ({result['seconds']:.0f} s), reused")
+            return result
+        log(f"[{name}] its dependencies changed since it ran ({why}): running it again")
+        marker.unlink()
     attempt = out / "stages" / f"{name}.attempt.json"
     before, attempts = 0.0, 1
     if attempt.is_file():
@@ -273,8 +304,9 @@ def _stage(out: Path, name: str, fn, log, recipe: Recipe) -> dict:
         done.set()
         beat.join()
     result.update(seconds=before + time.perf_counter() - t0, attempts=attempts, recipe=recipe.name,
-                  fields=_recipe_fields(recipe, name), threads=torch.get_num_threads())
-    _write_json(out / "stages" / f"{name}.json", result)
+                  fields=_recipe_fields(recipe, name), threads=torch.get_num_threads(),
+                  deps={d: _digest(r) for d, r in (deps or {}).items()})
+    _write_json(marker, result)
     attempt.unlink()
     log(f"[{name}] finished in {result['seconds']:.0f} s")
     return result
@@ -632,7 +664,8 @@ def run_pipeline(recipe: Recipe, out: str | os.PathLike, *, log=print, stop_afte
     if workers == 1:
         results = {}
         for node in chosen:
-            results[node.name] = _stage(out, node.name, lambda node=node: node.fn(results), log, recipe)
+            results[node.name] = _stage(out, node.name, lambda node=node: node.fn(results), log, recipe,
+                                        {d: results[d] for d in node.deps})
     else:
         results = _run_parallel(recipe, out, chosen, log, workers, threads or torch.get_num_threads())
     wall = _add_wall(out, time.perf_counter() - t0)
@@ -657,7 +690,12 @@ def _run_parallel(recipe: Recipe, out: Path, nodes: list[Node], log, workers: in
     """Each node in a child process once its dependencies are done, at most ``workers`` at a time."""
     child_threads = max(1, threads // workers)
     by_name = {n.name: n for n in nodes}
-    results = {n.name: r for n in nodes if (r := _finished(out, n.name, recipe)) is not None}
+    results = {}
+    for n in nodes:  # in graph order: a stage counts as done once what it ran on is done and unchanged
+        if all(d in results for d in n.deps):
+            r = _finished(out, n.name, recipe, {d: results[d] for d in n.deps})
+            if r is not None:
+                results[n.name] = r
     for name, r in results.items():
         log(f"[{name}] done before ({r['seconds']:.0f} s), reused")
     pending = [n for n in nodes if n.name not in results]
@@ -698,7 +736,7 @@ def _run_parallel(recipe: Recipe, out: Path, nodes: list[Node], log, workers: in
                 if proc.returncode != 0:
                     failed.append((name, proc.returncode, log_path))
                     continue
-                results[name] = _finished(out, name, recipe)
+                results[name] = _finished(out, name, recipe, {d: results[d] for d in by_name[name].deps})
                 log(f"[{name}] finished in {results[name]['seconds']:.0f} s")
     finally:
         for proc, _ in running.values():
@@ -725,7 +763,7 @@ def _run_one(out: Path, name: str, log) -> dict:
         results[dep] = _finished(out, dep, recipe)
         if results[dep] is None:
             raise RuntimeError(f"--only {name!r}: stage {dep!r} has not finished")
-    return _stage(out, name, lambda: nodes[name].fn(results), log, recipe)
+    return _stage(out, name, lambda: nodes[name].fn(results), log, recipe, results)
 
 
 def main(argv=None) -> dict:

@@ -168,6 +168,36 @@ def test_stage_time_is_the_sum_of_its_attempts(tmp_path, monkeypatch):
     assert not (tmp_path / "stages" / "data.attempt.json").exists()
 
 
+def test_a_stage_runs_again_when_its_dependencies_changed(tmp_path):
+    """A marker records digests of its dependencies' results: the same outputs (their timing aside)
+    reuse it; a changed, new or dropped dependency runs the stage again (and says which)."""
+    from distill import pipeline
+
+    recipe, logs, calls = pipeline.RECIPES["smoke"], [], []
+
+    def run(deps):
+        logs.clear()
+        return pipeline._stage(tmp_path, "test_controls", lambda: calls.append(1) or {"n": len(calls)},
+                               logs.append, recipe, deps)
+
+    a = {"best": "x/epoch_2", "seconds": 3.0, "attempts": 1}
+    assert run({"a": a})["n"] == 1
+    assert run({"a": dict(a, seconds=9.0, attempts=2, threads=4)})["n"] == 1  # bookkeeping only: reused
+    assert logs[-1].endswith("reused") and len(calls) == 1
+    assert run({"a": dict(a, best="x/epoch_3")})["n"] == 2
+    assert "changed: a" in logs[0] and "running it again" in logs[0]
+    assert run({"a": dict(a, best="x/epoch_3"), "b": {"best": "y"}})["n"] == 3  # a control row added
+    assert "new: b" in logs[0]
+    assert run({"b": {"best": "y"}})["n"] == 4 and "dropped: a" in logs[0]
+    assert run({"b": {"best": "y"}})["n"] == 4
+    marker = json.loads((tmp_path / "stages" / "test_controls.json").read_text())
+    assert set(marker["deps"]) == {"b"}
+    legacy = dict(marker)
+    del legacy["deps"]  # a marker from before markers recorded their dependencies: reused as it is
+    (tmp_path / "stages" / "test_controls.json").write_text(json.dumps(legacy))
+    assert run({"c": {"best": "z"}})["n"] == 4
+
+
 def test_stop_after_and_unknown_stage(tmp_path):
     from distill.pipeline import RECIPES, run_pipeline
 
