@@ -302,8 +302,9 @@ def _lr_val(per_lr: list[dict]) -> list[str]:
     return out
 
 
-def _grad_norm_finding(out: Path) -> dict | None:
-    """The students' gradient norms before clipping, from their runs' ``metrics.jsonl``.
+def _grad_norm_finding(curves: dict) -> dict | None:
+    """The students' gradient norms before clipping, from their runs' ``metrics.jsonl`` (``curves``:
+    ``_training_curves``).
 
     Per method, over the logged steps of every seed's run at the shared learning rate: the median
     norm and the share of steps above the run's clip (``train.grad_clip`` of its run_config.json).
@@ -313,11 +314,11 @@ def _grad_norm_finding(out: Path) -> dict | None:
     stats = {}
     for name in ("gkd", "rl", "sft_student"):
         norms, clipped = [], 0
-        for run in _seed_runs(out, name):
+        for run, curve in curves.get(name, []):
             if not (run / "run_config.json").is_file():
                 continue
             clip = json.loads((run / "run_config.json").read_text())["train"].get("grad_clip")
-            for row in _load_curve(run):
+            for row in curve:
                 g = row.get("grad_norm")
                 if g is not None:
                     norms.append(float(g))
@@ -390,11 +391,20 @@ def _load_curve(run_dir: Path) -> list[dict]:
         return [json.loads(line) for line in f if line.strip()]
 
 
+CURVE_ROWS = ("teacher", "student_init", "gkd", "rl", "sft_student")  # the rows with a training run per seed
+
+
+def _training_curves(out: Path) -> dict[str, list[tuple[Path, list[dict]]]]:
+    """Row name -> [(run folder, its metrics.jsonl rows)] per seed at the shared learning rate, read
+    once for the findings and the figures."""
+    return {name: [(run, _load_curve(run)) for run in _seed_runs(out, name)] for name in CURVE_ROWS}
+
+
 _COLOURS = {"teacher": "tab:blue", "gkd": "tab:green", "rl": "tab:red", "sft_student": "tab:orange",
             "student_init": "tab:grey", "constant_velocity": "tab:purple", "expert": "black"}
 
 
-def _figures(out: Path, recipe, sweeps: dict, results: dict) -> tuple[list[str], str | None]:
+def _figures(out: Path, recipe, sweeps: dict, results: dict, curves: dict) -> tuple[list[str], str | None]:
     try:
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
@@ -430,9 +440,8 @@ def _figures(out: Path, recipe, sweeps: dict, results: dict) -> tuple[list[str],
     fig = Figure(figsize=(11, 4), dpi=120)
     FigureCanvasAgg(fig)
     ax_loss, ax_kl = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
-    for name in ("teacher", "student_init", "gkd", "rl", "sft_student"):
-        for k, run in enumerate(_seed_runs(out, name)):
-            curve = _load_curve(run)
+    for name in CURVE_ROWS:
+        for k, (_, curve) in enumerate(curves[name]):
             if not curve:
                 continue
             steps = [c["step"] for c in curve]
@@ -578,10 +587,11 @@ def write_report(out: Path, recipe, results: dict, *, wall_seconds: float | None
     primary = next((r for r in rows if r["name"] == "teacher" and r["seed"] == recipe.primary_teacher_seed), None)
     facts = findings(agg, rows, sweeps, closed, controls,
                      {"stp3_l2_avg": _get(primary, METRICS["stp3_l2_avg"][0])} if primary else None)
-    grad = _grad_norm_finding(out)
+    curves = _training_curves(out)
+    grad = _grad_norm_finding(curves)
     if grad:
         facts.append(grad)
-    figures, note = _figures(out, recipe, sweeps, results)
+    figures, note = _figures(out, recipe, sweeps, results, curves)
     stage_seconds = {k: round(v["seconds"], 1) for k, v in results.items()}
     report = {
         "recipe": dataclasses.asdict(recipe),
