@@ -194,7 +194,7 @@ STAGE_FIELDS = {
     "gkd_lr": _DISTILLED, "gkd_lr_sweep": _DISTILLED,
     "rl_lr": _DISTILLED, "rl_lr_sweep": _DISTILLED, "sft_student_lr": _SFT_STUDENT,
     "sft_student_lr_sweep": _SFT_STUDENT + _EVAL,
-    "test_controls": _DISTILLED + _SFT_LONG + ("lr_sweep",),
+    "test_controls": _DISTILLED + _SFT_LONG,  # which controls it scores: its dependencies (their digests)
 }
 STAGES = ("data", "tokenizer", "teacher", "teacher_sweep", "student_init", "gkd", "gkd_sweep", "rl", "rl_sweep",
           "sft_student", "sft_student_sweep", "test", "closed_loop", "closed_loop_reference", "sft_long",

@@ -128,6 +128,27 @@ def test_second_invocation_reuses_finished_stages(smoke_run):
 
 
 @pytest.mark.slow
+def test_changed_controls_rerun_their_scoring_only(smoke_run, tmp_path):
+    """A recipe with other controls reuses the folder: test_controls, whose dependencies (the control
+    runs' sweeps) changed, runs again and scores the rows it now has; every other stage is reused."""
+    import dataclasses
+    import shutil
+
+    from distill.pipeline import RECIPES, run_pipeline
+
+    out = tmp_path / "smoke"
+    shutil.copytree(smoke_run[0], out)
+    fewer = dataclasses.replace(RECIPES["smoke"], capacity_control=False)
+    logs = []
+    report = run_pipeline(fewer, out, log=logs.append)
+    reran = [line for line in logs if "running it again" in line]
+    assert len(reran) == 1 and reran[0].startswith("[test_controls]"), logs
+    assert "dropped: gkd_long_sweep.s0, sft_long_sweep.s0" in reran[0]
+    assert not [line for line in logs if line.endswith("...") and not line.startswith("[test_controls]")], logs
+    assert {r["name"] for r in report["controls"]["rows"]} == {"gkd_best_lr", "rl_best_lr", "sft_student_best_lr"}
+
+
+@pytest.mark.slow
 def test_a_folder_of_another_recipe_is_refused(smoke_run):
     """A stage is reused only by a recipe that agrees on the fields it depends on."""
     import dataclasses
