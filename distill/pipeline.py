@@ -598,10 +598,10 @@ def stage_graph(recipe: Recipe, out: Path, log=print) -> list[Node]:
             control_deps.append(sweep_tag)
     if recipe.lr_sweep:
         def lr_candidates(r, name):
-            """(learning rate, its val sweep's result) for each rate the method ran at, in rate order."""
+            """(learning rate, its val sweep's result) for each rate the method ran at, the shared
+            rate first (it wins a tie)."""
             cands = [(recipe.student_lr, r[f"{name}_sweep.s{s0}"])]
-            cands += [(lr, r[f"{name}_lr_sweep.s{s0}.lr{lr:g}"]) for lr in recipe.lr_sweep]
-            return sorted(cands, key=lambda c: c[0])
+            return cands + [(lr, r[f"{name}_lr_sweep.s{s0}.lr{lr:g}"]) for lr in recipe.lr_sweep]
 
         def best_lr_checkpoint(r, name):
             """The method's best learning rate on val (its chosen checkpoint's val L2), test checkpoint."""
@@ -621,7 +621,8 @@ def stage_graph(recipe: Recipe, out: Path, log=print) -> list[Node]:
                 res["val_per_lr"] = {name: [{"lr": lr, "shared": lr == recipe.student_lr,
                                              "stp3_l2_avg": c["best_stp3_l2_avg"],
                                              "format_error_rate": c["best_format_error_rate"]}
-                                            for lr, c in lr_candidates(r, name)] for name in METHODS}
+                                            for lr, c in sorted(lr_candidates(r, name), key=lambda c: c[0])]
+                                    for name in METHODS}
             return res
         add("test_controls", tuple(dict.fromkeys(control_deps)), test_controls)
     return nodes
