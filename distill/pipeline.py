@@ -231,7 +231,7 @@ _NOT_OUTPUT = ("seconds", "attempts", "threads", "recipe", "fields", "deps")  # 
 def _digest(result: dict) -> str:
     """What a stage records of a dependency's result: a hash of what that stage produced (its
     bookkeeping, such as its time, left out), so that a rerun with the same output changes nothing."""
-    body = {k: v for k, v in result.items() if k not in _NOT_OUTPUT}
+    body = json.loads(json.dumps({k: v for k, v in result.items() if k not in _NOT_OUTPUT}))  # as on disk
     return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()[:16]
 
 

@@ -201,6 +201,9 @@ def test_a_stage_runs_again_when_its_dependencies_changed(tmp_path):
         return pipeline._stage(tmp_path, "test_controls", lambda: calls.append(1) or {"n": len(calls)},
                                logs.append, recipe, deps)
 
+    # a result in memory (tuples, int keys beside str keys) digests as it does read back from its marker
+    assert pipeline._digest({"rows": {0: (1, 2), "x": 3}}) == pipeline._digest({"rows": {"0": [1, 2], "x": 3},
+                                                                                "seconds": 1.0})
     a = {"best": "x/epoch_2", "seconds": 3.0, "attempts": 1}
     assert run({"a": a})["n"] == 1
     assert run({"a": dict(a, seconds=9.0, attempts=2, threads=4)})["n"] == 1  # bookkeeping only: reused
