@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
+import statistics
 import time
 
 import torch
@@ -37,7 +37,7 @@ from _common import print_figures, sync  # also puts the repository root on sys.
 
 from distill.checkpoint_io import hf_name
 from distill.model import CausalLM, Qwen3Config
-from rollout import generate
+from rollout import KVCache, generate
 
 PRESETS = {
     "tiny": dict(vocab_size=8192, hidden_size=256, intermediate_size=768, num_hidden_layers=4,
@@ -50,25 +50,37 @@ PRESETS = {
 PEAK_GBPS = {"H100": 3350.0, "H200": 4800.0}
 
 
-def best_times(fns, device, repeats):
-    """{name: best wall time} over ``repeats`` rounds; the functions run interleaved round by
-    round, so a load spike on a shared machine hits every contender alike."""
+def round_times(fns, device, rounds, *, calls=1, round_warmup=0, alternate=False):
+    """{name: [seconds per call, one per round]}: after one untimed call of each, the functions run
+    interleaved round by round (``alternate``: in reverse order every other round), each
+    ``round_warmup`` untimed then ``calls`` timed times per round, so a load spike on a shared
+    machine hits every contender alike."""
+    names = list(fns)
     for fn in fns.values():
         fn()  # warm-up
-    best = {k: float("inf") for k in fns}
-    for _ in range(repeats):
-        for k, fn in fns.items():
+    times = {k: [] for k in names}
+    for r in range(rounds):
+        for k in (names[::-1] if alternate and r % 2 else names):
+            for _ in range(round_warmup):
+                fns[k]()
             sync(device)
             t0 = time.perf_counter()
-            fn()
+            for _ in range(calls):
+                fns[k]()
             sync(device)
-            best[k] = min(best[k], time.perf_counter() - t0)
-    return best
+            times[k].append((time.perf_counter() - t0) / calls)
+    return times
+
+
+def best_times(fns, device, repeats):
+    """{name: best wall time} over ``repeats`` interleaved rounds after one warm-up (``round_times``)."""
+    return {k: min(v) for k, v in round_times(fns, device, repeats).items()}
 
 
 def load_baseline(root):
-    """``(generate, CausalLM)`` of another source tree's ``rollout`` package and ``distill/model.py``,
-    imported under other names (``baseline_rollout``, ``baseline_model``) next to this tree's."""
+    """``(generate, CausalLM, KVCache)`` of another source tree's ``rollout`` package and
+    ``distill/model.py``, imported under other names (``baseline_rollout``, ``baseline_model``) next
+    to this tree's."""
     import glob
     import os
     import sys
@@ -93,14 +105,13 @@ def load_baseline(root):
     sys.modules["baseline_model"] = model_mod
     path = os.path.join(root, "distill", "model.py")
     exec(compile(open(path).read(), path, "exec"), model_mod.__dict__)
-    return pkg.generate, model_mod.CausalLM
+    return pkg.generate, model_mod.CausalLM, pkg.kv_cache.KVCache
 
 
 def decode_step_ab(models, caches, vocab, device, *, batch=8, context=700, rounds=30, steps=50):
-    """SD: {name: per-round mean seconds of one cached decode step} for ``models`` (name -> model)
-    with their own cache classes (``caches``), interleaved round by round (the order alternates),
-    after a prefill of the same random ``context`` tokens; and whether every model's logits equal
-    the first's."""
+    """SD: ({name: per-round mean seconds of one cached decode step}, whether every model's logits
+    equal the first's) for ``models`` (name -> model) with their own cache classes (``caches``),
+    after a prefill of the same random ``context`` tokens (``round_times``, the order alternating)."""
     g = torch.Generator().manual_seed(11)
     ids = torch.randint(1, vocab, (batch, context), generator=g).to(device)
     tok = torch.randint(1, vocab, (batch, 1), generator=g).to(device)
@@ -120,19 +131,8 @@ def decode_step_ab(models, caches, vocab, device, *, batch=8, context=700, round
                 return model.forward_cached(tok, pos[:, -1:] + 1, cache)
             logits[name] = step().clone()
             steps_fn[name] = step
-        names = list(models)
-        times = {k: [] for k in names}
-        for r in range(rounds):
-            for name in (names if r % 2 == 0 else names[::-1]):
-                for _ in range(3):
-                    steps_fn[name]()
-                sync(device)
-                t0 = time.perf_counter()
-                for _ in range(steps):
-                    steps_fn[name]()
-                sync(device)
-                times[name].append((time.perf_counter() - t0) / steps)
-    first = logits[names[0]]
+        times = round_times(steps_fn, device, rounds, calls=steps, round_warmup=3, alternate=True)
+    first = next(iter(logits.values()))
     return times, all(torch.equal(first, v) for v in logits.values())
 
 
@@ -223,7 +223,7 @@ def main():
     gd = gpt_driver_prompts(8, vocab, seed=7)
     s7 = {}
     if args.baseline:
-        base_generate, base_cls = load_baseline(args.baseline)
+        base_generate, base_cls, base_cache = load_baseline(args.baseline)
         with torch.device(device):
             base_model = base_cls(cfg, seed=0)
         base_model = base_model.to(dtype).eval()
@@ -250,10 +250,6 @@ def main():
             s7[mode] = f"vs no sharing {line}"
         rows.append((f"S7 {mode} B8 GPT-Driver-length, ours / baseline", s7[mode], ">= 2x"))
     if args.baseline:  # SD: the decode forward alone, this tree against the baseline
-        import statistics
-
-        from rollout import KVCache
-        base_cache = sys.modules["baseline_rollout"].kv_cache.KVCache
         times, same = decode_step_ab({"ours": model, "baseline": base_model}, {"ours": KVCache, "baseline": base_cache},
                                      vocab, device)
         ratio = statistics.median(b / o for b, o in zip(times["baseline"], times["ours"]))

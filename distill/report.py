@@ -220,7 +220,7 @@ def findings(agg: dict, rows: list[dict], sweeps: dict, closed: dict | None = No
                             f"{100 * (1 - COLLAPSE_RATE):.0f}% of the test frames."})
 
     # controls
-    for f in _control_findings(agg, controls, teacher_l2, sweeps):
+    for f in _control_findings(agg, controls, teacher_l2):
         out.append(f)
     # closed loop
     if closed:
@@ -238,7 +238,7 @@ def _separated(a: dict, b: dict) -> str:
     return "separated by more than their spread" if apart else "within each other's spread"
 
 
-def _control_findings(agg: dict, controls: dict | None, teacher_l2, sweeps: dict | None = None) -> list[dict]:
+def _control_findings(agg: dict, controls: dict | None, teacher_l2) -> list[dict]:
     if not controls:
         return []
     out = []
