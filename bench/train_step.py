@@ -1,13 +1,15 @@
 """D4: time GKD steps of the tiny preset and print the phase breakdown (docs/benchmarks.md D4).
 
     OMP_NUM_THREADS=2 python bench/train_step.py [--steps 3] [--max-new-tokens 160] [--lmbda 1.0] [--batched-rollout]
+                                                 [--rollout-threads N | none]
 
 Builds synthetic data (planning_eval.synthetic), a tiny-teacher checkpoint (random init, with the
 tokenizer trained on the data) and runs ``distill.trainer.train`` for ``--steps`` GKD steps of the
 tiny preset (tiny-student, batch 4 = 2 x 2, T=0.9), on-policy share ``--lmbda`` (1.0: every micro-batch
-is sampled, the step that D4 times). Prints a table of the mean seconds per phase (rollout,
-teacher scoring, student forward+backward, optimizer) over the steps after the first (warm-up),
-their shares of the step, and last one JSON line with the figures.
+is sampled, the step that D4 times), the rollouts at ``--rollout-threads`` intra-op threads (default:
+the preset's ``sampling.rollout_threads``, 1; ``none``: the process's). Prints a table of the mean
+seconds per phase (rollout, teacher scoring, student forward+backward, optimizer) over the steps
+after the first (warm-up), their shares of the step, and last one JSON line with the figures.
 """
 import argparse
 import dataclasses
@@ -28,6 +30,8 @@ def main(argv=None):
     p.add_argument("--num-train", type=int, default=32)
     p.add_argument("--batched-rollout", action="store_true",
                    help="one seed per (step, rank) call (sampling.per_example_seed=false) instead of one per row")
+    p.add_argument("--rollout-threads", default=None,
+                   help="sampling.rollout_threads: an int, or none for the process's (default: the preset's)")
     args = p.parse_args(argv)
 
     import torch
@@ -39,6 +43,8 @@ def main(argv=None):
     data = os.path.join(work, "data")
     tok = _common.synthetic_data_and_tokenizer(data, args.num_train, 4)
     cfg = tiny("gkd")
+    rollout_threads = (cfg.sampling.rollout_threads if args.rollout_threads is None
+                       else None if args.rollout_threads == "none" else int(args.rollout_threads))
     _common.save_tiny_teacher(os.path.join(work, "teacher"), tok, cfg)
     cfg = dataclasses.replace(
         cfg, out=os.path.join(work, "run"),
@@ -47,7 +53,7 @@ def main(argv=None):
         train=dataclasses.replace(cfg.train, max_steps=args.steps + 1),
         gkd=dataclasses.replace(cfg.gkd, lmbda=args.lmbda),
         sampling=dataclasses.replace(cfg.sampling, max_new_tokens=args.max_new_tokens,
-                                     per_example_seed=not args.batched_rollout),
+                                     per_example_seed=not args.batched_rollout, rollout_threads=rollout_threads),
         checkpoint=dataclasses.replace(cfg.checkpoint, each_epoch=False, save_state=False),
         log=dataclasses.replace(cfg.log, tqdm=False))
     history = train(cfg)[1:]  # the first step warms up
@@ -57,7 +63,7 @@ def main(argv=None):
     step = statistics.mean(r["t_step"] for r in history)
     means = {k: statistics.mean(r[k] for r in history) for _, k in phases}
     device = "cuda" if torch.cuda.is_available() else f"cpu ({platform.processor() or platform.machine()}, " \
-             f"{torch.get_num_threads()} threads)"
+             f"{torch.get_num_threads()} threads, rollouts at {rollout_threads or 'the same'})"
     print(f"\nD4: tiny GKD step (batch {cfg.train.batch_size} = {cfg.train.micro_batch_size} x "
           f"{cfg.train.batch_size // cfg.train.micro_batch_size}, lambda {args.lmbda}, {args.max_new_tokens} new "
           f"tokens, {'one-seed' if args.batched_rollout else 'per-row seeded'} rollouts), mean of {len(history)} steps "
@@ -67,7 +73,9 @@ def main(argv=None):
         print(f"| {name} | {means[k]:.3f} | {means[k] / step:.1%} |")
     print(f"| step | {step:.3f} | 100% |")
     print(json.dumps({"bench": "train_step", "device": device, "steps": len(history),
-                      "rollout_mode": "one_seed" if args.batched_rollout else "per_row_seeds", "t_step": round(step, 4),
+                      "rollout_mode": "one_seed" if args.batched_rollout else "per_row_seeds",
+                      "rollout_threads": rollout_threads, "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "unset"),
+                      "t_step": round(step, 4),
                       **{k: round(v, 4) for k, v in means.items()},
                       "rollout_share": round(means["t_rollout"] / step, 4),
                       "on_policy": statistics.mean(r["on_policy"] for r in history),

@@ -225,11 +225,16 @@ class SamplingConfig:
     """Replay the rollouts' decode step as CUDA graphs (rollout.GraphPool); None: on when the device is CUDA."""
     share_prefix: bool = True
     """Prefill the prompts' common prefix (the system message) once per rollout and share its K/V across rows."""
+    rollout_threads: Optional[int] = None
+    """Intra-op CPU threads of each rollout call (rollout.generate's num_threads; None: the process's).
+    The tiny preset sets 1: at its size a decode op is a few microseconds of work, less than waking a
+    second OpenMP thread costs under OMP_WAIT_POLICY=PASSIVE (BENCHMARKS.md, "Threads"). Ignored off the CPU."""
 
     def __post_init__(self) -> None:
         _check_positive("sampling", "temperature", self.temperature)
         _check_positive("sampling", "top_k", self.top_k, allow_zero=True)
         _check_positive("sampling", "max_new_tokens", self.max_new_tokens)
+        _check_positive("sampling", "rollout_threads", self.rollout_threads)
         if not 0.0 < self.top_p <= 1.0:
             raise ValueError(f"sampling.top_p must be in (0, 1], got {self.top_p}")
 
@@ -477,7 +482,7 @@ def format_config(cfg: RunConfig) -> str:
 
 # Fields that may differ between a run and its resumption.
 _RESUME_FREE = {"out", "log.every_steps", "log.tqdm", "log.token_metrics", "sampling.cuda_graph",
-                "sampling.share_prefix", "checkpoint.dtype", "dist.timeout_minutes"}
+                "sampling.share_prefix", "sampling.rollout_threads", "checkpoint.dtype", "dist.timeout_minutes"}
 
 
 def config_diff(a: RunConfig, b: RunConfig, ignore=_RESUME_FREE) -> list[str]:

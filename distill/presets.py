@@ -75,7 +75,7 @@ def tiny(method: str = "sft", student: str = "tiny-student", teacher: str | None
         train=TrainConfig(lr=3e-3 if method == "sft" else 1e-3, epochs=1, batch_size=4, micro_batch_size=2,
                           warmup_steps=0, chunk_size=256),
         gkd=GKDConfig(), rl=RLConfig(),
-        sampling=SamplingConfig(temperature=0.7 if rl else 0.9, max_new_tokens=160),
+        sampling=SamplingConfig(temperature=0.7 if rl else 0.9, max_new_tokens=160, rollout_threads=1),
         checkpoint=CheckpointConfig(), log=LogConfig(),
     )
 

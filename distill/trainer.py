@@ -330,7 +330,8 @@ def rollout_phase(run: Run, step: int, mbs: list[list[Row]]) -> dict[int, tuple[
             ro = rollout.generate(model, [list(run.examples[r.example].prompt_ids) for r in rows],
                                   max_new_tokens=samp.max_new_tokens, temperature=samp.temperature, top_p=samp.top_p,
                                   top_k=samp.top_k, eos_token_ids=run.eos, pad_token_id=run.pad, seed=seed,
-                                  cuda_graph=cuda_graph, share_prefix=samp.share_prefix)
+                                  cuda_graph=cuda_graph, share_prefix=samp.share_prefix,
+                                  num_threads=samp.rollout_threads)
             for b, r in enumerate(rows):
                 keep = ro.completion_mask[b]
                 sampled[r.position] = (ro.tokens[b][keep].tolist(), ro.logprobs[b][keep].tolist())

@@ -46,6 +46,16 @@ Finished rows keep being computed (static batch) but their tokens are forced to 
 outputs ignored; every decode slot is a valid key, which no real token of that row ever sees
 after its EOS anyway.
 
+Threads (``num_threads``, CPU only): the whole call, prefill and decode, runs under
+``torch.set_num_threads(num_threads)`` and the caller's count comes back on return, also when it
+raises. Its tokens and log-probs are then those of a process at that many threads, whatever the
+caller's count. At a small model's size a decode op is a few microseconds of work, less than waking
+a second OpenMP thread costs under ``OMP_WAIT_POLICY=PASSIVE`` (the project's setting), so one
+thread decodes up to 2x faster than two; from a hidden size of ~256 at batch 8, two threads win
+(BENCHMARKS.md, "Threads"). The floats can differ from those at the caller's count (a matmul over
+6 rows splits its work differently over two threads than over one), so it is off unless asked for:
+the trainer passes ``sampling.rollout_threads`` (1 in the tiny preset).
+
 CUDA graphs (``cuda_graph=True``, CUDA only; ``None`` = on when the device is CUDA): the decode
 step runs as a captured torch.cuda.CUDAGraph, replayed per token with the token and position
 written into static input buffers; the prefill and the sampling stay eager (so per-row seeds and
@@ -101,6 +111,7 @@ Deliberate choices:
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import operator
 import os
@@ -221,7 +232,7 @@ def generate(model, prompts: Sequence[Sequence[int]], *, max_new_tokens: int, te
              generator: torch.Generator | Sequence[torch.Generator] | None = None,
              device: torch.device | str | None = None, cuda_graph: bool | None = False,
              stop_check_interval: int = 8, graph_pool: GraphPool | None = None,
-             share_prefix: bool = True) -> Rollout:
+             share_prefix: bool = True, num_threads: int | None = None) -> Rollout:
     """Sample completions for ``prompts`` (list of token-id lists, any lengths) from ``model``.
 
     temperature 0 = greedy. ``seed``: an int seeds one private torch.Generator for the batch
@@ -231,101 +242,120 @@ def generate(model, prompts: Sequence[Sequence[int]], *, max_new_tokens: int, te
     (``seed`` wins if both). ``device`` defaults to the model's. ``cuda_graph``: replay the decode
     step as a CUDA graph (True, CUDA only; None: on when ``device`` is CUDA), from ``graph_pool``
     (default: the model's own ``GraphPool.for_model(model)``); see the module docstring.
+    ``num_threads``: on a CPU device, the call runs at that many intra-op threads and the caller's
+    count comes back on return (module docstring, "Threads"); None: the caller's.
     Returns a ``Rollout`` (shapes in its docstring)."""
     if not isinstance(max_new_tokens, int) or max_new_tokens < 1:
         raise ValueError(f"max_new_tokens must be an int >= 1, got {max_new_tokens!r}")
     check_sampling_args(temperature, top_k, top_p)
     if stop_check_interval < 1:
         raise ValueError(f"stop_check_interval must be >= 1, got {stop_check_interval}")
+    if num_threads is not None and (type(num_threads) is not int or num_threads < 1):
+        raise ValueError(f"num_threads must be None or an int >= 1, got {num_threads!r}")
     param = next(model.parameters())
     device = torch.device(device) if device is not None else param.device
-    use_graph = resolve_cuda_graph(cuda_graph, device)
-    if use_graph and device.type not in _GraphStep.device_types:
-        raise ValueError(f"cuda_graph=True needs a CUDA device, got {device}")
-    prompt_ids, prompt_valid = _left_pad(prompts, pad_token_id)  # (B, P)
-    B, P = prompt_ids.shape
-    own_generators = seed is not None  # generators made here: nobody sees their state afterwards
-    generator = _generators(seed, generator, B, device)
-    M = max_new_tokens
-    Lp = shared_prefix_length(prompts) if share_prefix else 0  # the shared block (step 2 of the docstring)
-    if Lp:
-        suffix_ids, suffix_valid = _left_pad([p[Lp:] for p in prompts], pad_token_id)  # (B, Ps)
-        suffix_ids, suffix_valid = suffix_ids.to(device), suffix_valid.to(device)
-    slots = Lp + (suffix_ids.shape[1] if Lp else P) + M
-    prompt_ids, prompt_valid = prompt_ids.to(device), prompt_valid.to(device)
-    entry = None
-    if use_graph and M > 1:  # a pooled static cache (cache_bucket(slots) slots) and its graph
-        pool = graph_pool if graph_pool is not None else GraphPool.for_model(model)
-        entry = pool.acquire(model, B, slots, dtype=param.dtype, device=device)
-        cache = entry.cache
-    else:
-        num_layers, num_kv, head_dim = model.kv_layout()
-        cache = KVCache(num_layers, B, slots, num_kv, head_dim, dtype=param.dtype, device=device)
-
-    # ---- prefill --------------------------------------------------------------------------
-    if Lp:
-        cache.open_shared(Lp)  # the common prefix once, at batch 1, into every row's slots [0, Lp)
-        model.forward_cached(torch.as_tensor([list(prompts[0][:Lp])], dtype=torch.long, device=device),
-                             torch.arange(Lp, device=device)[None], cache, last_only=True)  # (1, Lp)
-        positions = Lp + (suffix_valid.long().cumsum(-1) - 1).clamp(min=0)  # (B, Ps)
-        cache.open(suffix_valid)
-        logits = model.forward_cached(suffix_ids, positions, cache, last_only=True)[:, -1]  # (B, V)
-    else:
-        positions = (prompt_valid.long().cumsum(-1) - 1).clamp(min=0)  # (B, P)
-        cache.open(prompt_valid)
-        logits = model.forward_cached(prompt_ids, positions, cache, last_only=True)[:, -1]  # (B, V)
-    next_pos = positions[:, -1:] + 1  # (B, 1)
-
-    step = None
-    if entry is not None:
-        cache.make_static()  # the graph's write slot = the prompt block's end, in place
-        step = entry.step
-    V = logits.shape[-1]
-    is_eos = torch.zeros(V, dtype=torch.bool, device=device)  # (V,) a lookup: one kernel per step
-    eos = [int(e) for e in eos_token_ids if 0 <= int(e) < V]
-    if eos:
-        is_eos[torch.tensor(eos, dtype=torch.long, device=device)] = True
-    noise = (NoiseBlocks(generator, B, V, M, device) if temperature != 0 and own_generators
-             and NoiseBlocks.supported(generator) else None)
-    out = torch.full((B, M), pad_token_id, dtype=torch.long, device=device)  # (B, M)
-    out_lp = torch.zeros(B, M, dtype=torch.float32, device=device)  # (B, M)
-    done = torch.zeros(B, dtype=torch.bool, device=device)  # (B,)
-    done_at = torch.zeros(B, M, dtype=torch.bool, device=device)  # (B, M): done before step i
-
-    # ---- decode ---------------------------------------------------------------------------
-    for i in range(M):
-        tok, lp = select_tokens(logits, temperature=temperature, top_k=top_k, top_p=top_p, generator=generator,
-                                log_noise=None if noise is None else noise.next())
-        done_at[:, i] = done
-        tok.masked_fill_(done, pad_token_id)
-        out[:, i] = tok
-        out_lp[:, i] = lp
-        if eos:
-            done |= is_eos[tok]
-        if i + 1 == M or ((i + 1) % stop_check_interval == 0 and bool(done.all())):
-            break
-        if step is not None:
-            logits = step(tok, next_pos)
+    with _intra_op_threads(num_threads if device.type == "cpu" else None):
+        use_graph = resolve_cuda_graph(cuda_graph, device)
+        if use_graph and device.type not in _GraphStep.device_types:
+            raise ValueError(f"cuda_graph=True needs a CUDA device, got {device}")
+        prompt_ids, prompt_valid = _left_pad(prompts, pad_token_id)  # (B, P)
+        B, P = prompt_ids.shape
+        own_generators = seed is not None  # generators made here: nobody sees their state afterwards
+        generator = _generators(seed, generator, B, device)
+        M = max_new_tokens
+        Lp = shared_prefix_length(prompts) if share_prefix else 0  # the shared block (step 2 of the docstring)
+        if Lp:
+            suffix_ids, suffix_valid = _left_pad([p[Lp:] for p in prompts], pad_token_id)  # (B, Ps)
+            suffix_ids, suffix_valid = suffix_ids.to(device), suffix_valid.to(device)
+        slots = Lp + (suffix_ids.shape[1] if Lp else P) + M
+        prompt_ids, prompt_valid = prompt_ids.to(device), prompt_valid.to(device)
+        entry = None
+        if use_graph and M > 1:  # a pooled static cache (cache_bucket(slots) slots) and its graph
+            pool = graph_pool if graph_pool is not None else GraphPool.for_model(model)
+            entry = pool.acquire(model, B, slots, dtype=param.dtype, device=device)
+            cache = entry.cache
         else:
-            cache.open_decode()
-            logits = model.forward_cached(tok[:, None], next_pos, cache)[:, -1]  # (B, V)
-        next_pos = next_pos + 1
+            num_layers, num_kv, head_dim = model.kv_layout()
+            cache = KVCache(num_layers, B, slots, num_kv, head_dim, dtype=param.dtype, device=device)
 
-    # ---- assemble -------------------------------------------------------------------------
-    out_mask = ~done_at  # (B, M): a row's tokens up to and including its first EOS
-    out_mask[:, i + 1:] = False
-    out_lp.masked_fill_(~out_mask, 0.0)
-    lengths = out_mask.sum(dim=1)  # (B,)
-    G = int(lengths.max())
-    tokens = torch.cat([prompt_ids, out[:, :G]], dim=1)  # (B, P + G)
-    zeros = torch.zeros(B, P, dtype=torch.bool, device=device)
-    completion_mask = torch.cat([zeros, out_mask[:, :G]], dim=1)
-    prompt_mask = torch.cat([prompt_valid, torch.zeros(B, G, dtype=torch.bool, device=device)], dim=1)
-    logprobs = torch.cat([torch.zeros(B, P, dtype=torch.float32, device=device), out_lp[:, :G]], dim=1)
-    out_cpu, lengths_cpu = out[:, :G].cpu(), lengths.cpu()
-    completions = [out_cpu[b, : int(lengths_cpu[b])].tolist() for b in range(B)]
-    return Rollout(tokens=tokens, prompt_mask=prompt_mask, completion_mask=completion_mask,
-                   logprobs=logprobs, completions=completions, finished=done.clone())
+        # ---- prefill --------------------------------------------------------------------------
+        if Lp:
+            cache.open_shared(Lp)  # the common prefix once, at batch 1, into every row's slots [0, Lp)
+            model.forward_cached(torch.as_tensor([list(prompts[0][:Lp])], dtype=torch.long, device=device),
+                                 torch.arange(Lp, device=device)[None], cache, last_only=True)  # (1, Lp)
+            positions = Lp + (suffix_valid.long().cumsum(-1) - 1).clamp(min=0)  # (B, Ps)
+            cache.open(suffix_valid)
+            logits = model.forward_cached(suffix_ids, positions, cache, last_only=True)[:, -1]  # (B, V)
+        else:
+            positions = (prompt_valid.long().cumsum(-1) - 1).clamp(min=0)  # (B, P)
+            cache.open(prompt_valid)
+            logits = model.forward_cached(prompt_ids, positions, cache, last_only=True)[:, -1]  # (B, V)
+        next_pos = positions[:, -1:] + 1  # (B, 1)
+
+        step = None
+        if entry is not None:
+            cache.make_static()  # the graph's write slot = the prompt block's end, in place
+            step = entry.step
+        V = logits.shape[-1]
+        is_eos = torch.zeros(V, dtype=torch.bool, device=device)  # (V,) a lookup: one kernel per step
+        eos = [int(e) for e in eos_token_ids if 0 <= int(e) < V]
+        if eos:
+            is_eos[torch.tensor(eos, dtype=torch.long, device=device)] = True
+        noise = (NoiseBlocks(generator, B, V, M, device) if temperature != 0 and own_generators
+                 and NoiseBlocks.supported(generator) else None)
+        out = torch.full((B, M), pad_token_id, dtype=torch.long, device=device)  # (B, M)
+        out_lp = torch.zeros(B, M, dtype=torch.float32, device=device)  # (B, M)
+        done = torch.zeros(B, dtype=torch.bool, device=device)  # (B,)
+        done_at = torch.zeros(B, M, dtype=torch.bool, device=device)  # (B, M): done before step i
+
+        # ---- decode ---------------------------------------------------------------------------
+        for i in range(M):
+            tok, lp = select_tokens(logits, temperature=temperature, top_k=top_k, top_p=top_p, generator=generator,
+                                    log_noise=None if noise is None else noise.next())
+            done_at[:, i] = done
+            tok.masked_fill_(done, pad_token_id)
+            out[:, i] = tok
+            out_lp[:, i] = lp
+            if eos:
+                done |= is_eos[tok]
+            if i + 1 == M or ((i + 1) % stop_check_interval == 0 and bool(done.all())):
+                break
+            if step is not None:
+                logits = step(tok, next_pos)
+            else:
+                cache.open_decode()
+                logits = model.forward_cached(tok[:, None], next_pos, cache)[:, -1]  # (B, V)
+            next_pos = next_pos + 1
+
+        # ---- assemble -------------------------------------------------------------------------
+        out_mask = ~done_at  # (B, M): a row's tokens up to and including its first EOS
+        out_mask[:, i + 1:] = False
+        out_lp.masked_fill_(~out_mask, 0.0)
+        lengths = out_mask.sum(dim=1)  # (B,)
+        G = int(lengths.max())
+        tokens = torch.cat([prompt_ids, out[:, :G]], dim=1)  # (B, P + G)
+        zeros = torch.zeros(B, P, dtype=torch.bool, device=device)
+        completion_mask = torch.cat([zeros, out_mask[:, :G]], dim=1)
+        prompt_mask = torch.cat([prompt_valid, torch.zeros(B, G, dtype=torch.bool, device=device)], dim=1)
+        logprobs = torch.cat([torch.zeros(B, P, dtype=torch.float32, device=device), out_lp[:, :G]], dim=1)
+        out_cpu, lengths_cpu = out[:, :G].cpu(), lengths.cpu()
+        completions = [out_cpu[b, : int(lengths_cpu[b])].tolist() for b in range(B)]
+        return Rollout(tokens=tokens, prompt_mask=prompt_mask, completion_mask=completion_mask,
+                       logprobs=logprobs, completions=completions, finished=done.clone())
+
+
+@contextlib.contextmanager
+def _intra_op_threads(n: int | None):
+    """``torch.set_num_threads(n)`` inside the block, the previous count restored after it (None: no change)."""
+    before = torch.get_num_threads()
+    if n is None or n == before:
+        yield
+        return
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 SHARED_PREFIX_MIN = 16  # tokens: a shorter common prefix is not worth its own forward

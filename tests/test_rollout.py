@@ -743,3 +743,55 @@ def test_noise_blocks_equal_per_step_draws(shared):
     for _ in range(steps):
         assert torch.equal(blocks.next(), race_noise(like, ref_gen).log())
     assert not NoiseBlocks.supported(None)
+
+
+
+class ThreadsSeen(CounterModel):
+    """CounterModel that records torch.get_num_threads() at every forward; ``fail_at`` raises."""
+
+    def __init__(self, vocab=16, fail_at=None):
+        super().__init__(vocab)
+        self.seen, self.fail_at = [], fail_at
+
+    def forward_cached(self, input_ids, position_ids, cache, last_only=False):
+        self.seen.append(torch.get_num_threads())
+        if len(self.seen) == self.fail_at:
+            raise RuntimeError("forward failed")
+        return super().forward_cached(input_ids, position_ids, cache, last_only)
+
+
+def test_num_threads_runs_the_whole_call_at_that_count():
+    """``num_threads`` (the sampler docstring, "Threads"): every forward of the call, prefill and
+    decode, runs at that count, so the rollout is bit for bit the one made at that count; the
+    caller's count comes back after the call, also when a forward raises."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        model = tiny_model(seed=31)
+        prompts = prefixed_prompts(seed=31)
+        for kw in (dict(temperature=0), dict(temperature=0.9, seed=[3, 1, 4, 1, 5, 9]),
+                   dict(temperature=0.9, top_p=0.9, seed=2)):
+            kw.update(max_new_tokens=20, eos_token_ids=ROW_EOS)
+            two = generate(model, prompts, **kw)
+            one = generate(model, prompts, num_threads=1, **kw)
+            assert torch.get_num_threads() == 2
+            torch.set_num_threads(1)
+            ref = generate(model, prompts, **kw)
+            torch.set_num_threads(2)
+            assert torch.equal(one.tokens, ref.tokens) and torch.equal(one.logprobs, ref.logprobs), kw
+            assert torch.equal(one.tokens, two.tokens), kw  # the tokens of the caller's count here
+            torch.testing.assert_close(one.logprobs, two.logprobs, atol=1e-5, rtol=0)
+        seen = ThreadsSeen(16)
+        p = [1, 2, 3, 4, 5] * 4
+        generate(seen, [p + [6], p + [9, 10]], max_new_tokens=4, temperature=0, num_threads=1)
+        assert seen.seen == [1] * 5  # the shared prefix, the suffixes, 3 decode steps
+        assert torch.get_num_threads() == 2
+        with pytest.raises(RuntimeError, match="forward failed"):
+            generate(ThreadsSeen(16, fail_at=4), [p + [6], p + [9, 10]], max_new_tokens=4, temperature=0,
+                     num_threads=1)
+        assert torch.get_num_threads() == 2
+        for bad in (0, -1, 1.5, "1", True):
+            with pytest.raises(ValueError, match="num_threads"):
+                generate(seen, [p], max_new_tokens=2, num_threads=bad)
+    finally:
+        torch.set_num_threads(before)
