@@ -605,9 +605,7 @@ def stage_graph(recipe: Recipe, out: Path, log=print) -> list[Node]:
 
         def best_lr_checkpoint(r, name):
             """The method's best learning rate on val (its chosen checkpoint's val L2), test checkpoint."""
-            lr, res = min(lr_candidates(r, name),
-                          key=lambda c: (c[1]["best_format_error_rate"] > 0.5, c[1]["best_stp3_l2_avg"]
-                                         if c[1]["best_stp3_l2_avg"] is not None else float("inf")))
+            lr, res = best_learning_rate(lr_candidates(r, name))
             return lr, str(out / res["best"])
         for name in METHODS:
             control_deps.append(f"{name}_sweep.s{s0}")
@@ -626,6 +624,18 @@ def stage_graph(recipe: Recipe, out: Path, log=print) -> list[Node]:
             return res
         add("test_controls", tuple(dict.fromkeys(control_deps)), test_controls)
     return nodes
+
+
+def best_learning_rate(candidates: list[tuple[float, dict]]) -> tuple[float, dict]:
+    """The (learning rate, val sweep result) of the lowest val ST-P3 L2 (``best_stp3_l2_avg``) among
+    ``candidates``, a rate whose chosen checkpoint fails the format more often than not
+    (``best_format_error_rate`` > 0.5) or has no L2 ranked last; on a tie the earlier candidate wins
+    (the pipeline lists the shared rate first)."""
+    def key(c):
+        res = c[1]
+        l2 = res["best_stp3_l2_avg"]
+        return res["best_format_error_rate"] > 0.5, l2 if l2 is not None else float("inf")
+    return min(candidates, key=key)
 
 
 # ---- running the graph -------------------------------------------------------------------------

@@ -256,6 +256,19 @@ def test_recipe_seeds_are_checked():
         dataclasses.replace(RECIPES["smoke"], lr_sweep=(RECIPES["smoke"].student_lr,))
 
 
+def test_best_learning_rate_keeps_the_shared_rate_on_a_tie():
+    from distill.pipeline import best_learning_rate
+
+    def swept(l2, format_errors=0.0):
+        return {"best_stp3_l2_avg": l2, "best_format_error_rate": format_errors, "best": "checkpoint"}
+
+    shared, higher = (1e-3, swept(2.0)), (3e-3, swept(2.5))
+    assert best_learning_rate([shared, (3e-4, swept(2.0)), higher])[0] == 1e-3  # a tie: the first listed
+    assert best_learning_rate([shared, (3e-4, swept(1.9)), higher])[0] == 3e-4
+    assert best_learning_rate([shared, (3e-4, swept(1.0, format_errors=0.6)), higher])[0] == 1e-3
+    assert best_learning_rate([(1e-3, swept(None)), higher])[0] == 3e-3  # no L2 ranks after any L2
+
+
 @pytest.mark.slow
 def test_workers_run_independent_stages_in_child_processes(tmp_path):
     """--workers 2: the first teacher (a solo stage) trains alone on both threads; then the two
