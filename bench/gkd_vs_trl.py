@@ -1,6 +1,6 @@
 """GKD step vs TRL's ``GKDTrainer`` (optional: TRL is a peer here, never a dependency of the library).
 
-    OMP_WAIT_POLICY=PASSIVE python bench/gkd_vs_trl.py [--steps 5] [--rounds 2] [--threads 2]
+    OMP_WAIT_POLICY=PASSIVE python bench/gkd_vs_trl.py [--steps 5] [--rounds 2] [--threads 2] [--overlap]
 
 The setting of issue 16: the same tiny teacher and student directories (random ``tiny-teacher`` /
 ``tiny-student`` at the synthetic data's tokenizer, saved once with ``distill.checkpoint.save_checkpoint``),
@@ -14,7 +14,9 @@ off like ours (TRL's config defaults it on, and with it ``generate`` runs withou
 ~14.5 s per 128-token micro-batch here instead of ~2.7 s). Both see the examples in
 file order (no shuffle; TRL through a sequential sampler) and the same pre-tokenised rows (our
 ``distill.data.load_examples``: prompt ids, answer ids). A last pair of runs at lambda 0 (the
-dataset's answers, no sampling) checks that the first step's losses agree.
+dataset's answers, no sampling) checks that the first step's losses agree. ``--overlap`` adds a third
+run per round, ours with ``train.overlap_teacher_prompts=true`` (off by default: it changes the
+teacher's floats by reduction order; distill/teacher_prompts.py).
 
 Without TRL (``import trl`` fails) it prints a SKIP line for the TRL side and times ours alone.
 Prints a table, then one JSON line.
@@ -71,7 +73,7 @@ def examples(work: str):
                          max_prompt_tokens=cfg.data.max_prompt_tokens, max_answer_tokens=cfg.data.max_answer_tokens)
 
 
-def child_ours(work: str, lmbda: float, steps: int) -> dict:
+def child_ours(work: str, lmbda: float, steps: int, overlap: bool = False) -> dict:
     import dataclasses
 
     from distill.presets import tiny
@@ -81,7 +83,8 @@ def child_ours(work: str, lmbda: float, steps: int) -> dict:
     cfg = dataclasses.replace(
         cfg, out=os.path.join(work, f"ours_{os.getpid()}"),
         data=dataclasses.replace(cfg.data, path=os.path.join(work, "data"), shuffle=False),
-        train=dataclasses.replace(cfg.train, batch_size=4, micro_batch_size=2, max_steps=steps, lr=LR),
+        train=dataclasses.replace(cfg.train, batch_size=4, micro_batch_size=2, max_steps=steps, lr=LR,
+                                  overlap_teacher_prompts=overlap),
         gkd=dataclasses.replace(cfg.gkd, lmbda=lmbda, beta=BETA),
         sampling=dataclasses.replace(cfg.sampling, temperature=TEMPERATURE, max_new_tokens=NEW_TOKENS),
         checkpoint=dataclasses.replace(cfg.checkpoint, each_epoch=False, save_state=False),
@@ -155,7 +158,8 @@ def main():
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--num-train", type=int, default=64)
     ap.add_argument("--work", default=None, help="reuse a built folder (default: a new temporary one)")
-    ap.add_argument("--child", choices=["ours", "trl"], help=argparse.SUPPRESS)
+    ap.add_argument("--overlap", action="store_true", help="also time ours with train.overlap_teacher_prompts")
+    ap.add_argument("--child", choices=["ours", "ours+overlap", "trl"], help=argparse.SUPPRESS)
     ap.add_argument("--lmbda", type=float, default=1.0, help=argparse.SUPPRESS)
     args = ap.parse_args()
 
@@ -163,8 +167,11 @@ def main():
         import torch
 
         torch.set_num_threads(args.threads)
-        fn = child_ours if args.child == "ours" else child_trl
-        print(json.dumps(fn(args.work, args.lmbda, args.steps)))
+        if args.child == "trl":
+            out = child_trl(args.work, args.lmbda, args.steps)
+        else:
+            out = child_ours(args.work, args.lmbda, args.steps, overlap=args.child == "ours+overlap")
+        print(json.dumps(out))
         return
 
     work = args.work or tempfile.mkdtemp(prefix="bench_gkd_trl_")
@@ -174,19 +181,23 @@ def main():
     if not has_trl:
         print("SKIP TRL: `import trl` (trl.experimental.gkd.GKDTrainer) failed; timing ours alone. "
               "Install the peer with `pip install trl` to compare.")
-    kinds = ["ours", "trl"] if has_trl else ["ours"]
+    kinds = ["ours"] + (["ours+overlap"] if args.overlap else []) + (["trl"] if has_trl else [])
     runs = {k: [] for k in kinds}
     for _ in range(args.rounds):
         for k in kinds:
             r = run_child(k, work, 1.0, args.steps, args.threads)
             runs[k].append(statistics.mean(r["step_s"][1:]))
-            if k == "ours":
-                runs.setdefault("ours_rollout", []).append(statistics.mean(r["rollout_s"][1:]))
+            if k != "trl":
+                runs.setdefault(f"{k}_rollout", []).append(statistics.mean(r["rollout_s"][1:]))
     res = {"bench": "gkd_vs_trl", "threads": args.threads, "steps": args.steps, "rounds": args.rounds,
            "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "PASSIVE"), "trl": has_trl,
            "ours_step_s": runs["ours"], "ours_rollout_s": runs["ours_rollout"]}
     rows = [("ours: s/step per run (rollout)", ", ".join(f"{a:.3f} ({b:.3f})" for a, b in
                                                          zip(runs["ours"], runs["ours_rollout"])), "")]
+    if args.overlap:
+        res["overlap_step_s"], res["overlap_rollout_s"] = runs["ours+overlap"], runs["ours+overlap_rollout"]
+        rows.append(("ours+overlap: s/step per run (rollout)", ", ".join(
+            f"{a:.3f} ({b:.3f})" for a, b in zip(runs["ours+overlap"], runs["ours+overlap_rollout"])), ""))
     if has_trl:
         import trl
 
@@ -194,6 +205,10 @@ def main():
         res["ratios"] = [t / o for o, t in zip(runs["ours"], runs["trl"])]
         rows.append((f"TRL {trl.__version__}: s/step per run", ", ".join(f"{t:.3f}" for t in runs["trl"]), ""))
         rows.append(("TRL / ours per round", ", ".join(f"{x:.2f}x" for x in res["ratios"]), ">= 5x"))
+        if args.overlap:
+            res["overlap_ratios"] = [t / o for o, t in zip(runs["ours+overlap"], runs["trl"])]
+            rows.append(("TRL / ours+overlap per round", ", ".join(f"{x:.2f}x" for x in res["overlap_ratios"]),
+                         ">= 5x"))
         a, b = run_child("ours", work, 0.0, 1, args.threads), run_child("trl", work, 0.0, 1, args.threads)
         res["lambda0_first_loss_ours"], res["lambda0_first_loss_trl"] = a["first_loss"], b["first_loss"]
         res["lambda0_abs_diff"] = abs(a["first_loss"] - b["first_loss"])

@@ -1,13 +1,15 @@
 """D4: time GKD steps of the tiny preset and print the phase breakdown (docs/benchmarks.md D4).
 
     OMP_NUM_THREADS=2 python bench/train_step.py [--steps 3] [--max-new-tokens 160] [--lmbda 1.0] [--batched-rollout]
-                                                 [--rollout-threads N | none]
+                                                 [--rollout-threads N | none] [--overlap-teacher-prompts]
 
 Builds synthetic data (planning_eval.synthetic), a tiny-teacher checkpoint (random init, with the
 tokenizer trained on the data) and runs ``distill.trainer.train`` for ``--steps`` GKD steps of the
 tiny preset (tiny-student, batch 4 = 2 x 2, T=0.9), on-policy share ``--lmbda`` (1.0: every micro-batch
 is sampled, the step that D4 times), the rollouts at ``--rollout-threads`` intra-op threads (default:
-the preset's ``sampling.rollout_threads``, 1; ``none``: the process's). Prints a table of the mean
+the preset's ``sampling.rollout_threads``, 1; ``none``: the process's), with
+``--overlap-teacher-prompts`` the teacher's prompts scored during the rollout
+(``train.overlap_teacher_prompts``). Prints a table of the mean
 seconds per phase (rollout, teacher scoring, student forward+backward, optimizer) over the steps
 after the first (warm-up), their shares of the step, and last one JSON line with the figures.
 """
@@ -32,6 +34,7 @@ def main(argv=None):
                    help="one seed per (step, rank) call (sampling.per_example_seed=false) instead of one per row")
     p.add_argument("--rollout-threads", default=None,
                    help="sampling.rollout_threads: an int, or none for the process's (default: the preset's)")
+    p.add_argument("--overlap-teacher-prompts", action="store_true", help="train.overlap_teacher_prompts=true")
     args = p.parse_args(argv)
 
     import torch
@@ -50,7 +53,8 @@ def main(argv=None):
         cfg, out=os.path.join(work, "run"),
         model=dataclasses.replace(cfg.model, teacher=os.path.join(work, "teacher")),
         data=dataclasses.replace(cfg.data, path=data),
-        train=dataclasses.replace(cfg.train, max_steps=args.steps + 1),
+        train=dataclasses.replace(cfg.train, max_steps=args.steps + 1,
+                                  overlap_teacher_prompts=args.overlap_teacher_prompts),
         gkd=dataclasses.replace(cfg.gkd, lmbda=args.lmbda),
         sampling=dataclasses.replace(cfg.sampling, max_new_tokens=args.max_new_tokens,
                                      per_example_seed=not args.batched_rollout, rollout_threads=rollout_threads),
@@ -74,7 +78,8 @@ def main(argv=None):
     print(f"| step | {step:.3f} | 100% |")
     print(json.dumps({"bench": "train_step", "device": device, "steps": len(history),
                       "rollout_mode": "one_seed" if args.batched_rollout else "per_row_seeds",
-                      "rollout_threads": rollout_threads, "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "unset"),
+                      "rollout_threads": rollout_threads, "overlap_teacher_prompts": args.overlap_teacher_prompts,
+                      "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "unset"),
                       "t_step": round(step, 4),
                       **{k: round(v, 4) for k, v in means.items()},
                       "rollout_share": round(means["t_rollout"] / step, 4),

@@ -147,6 +147,10 @@ class TrainConfig:
     """sft only (TRL's name): False also trains on the prompt's tokens (a language-model warm-up)."""
     chunk_size: int = 1024
     """Rows per chunk of the fused losses."""
+    overlap_teacher_prompts: bool = False
+    """gkd/rl on the CPU: the teacher's forward over the step's prompts runs in a second thread during the
+    rollout, and afterwards only the completions go through it (distill/teacher_prompts.py). The teacher's
+    floats change by reduction order (~1e-6), hence off by default; needs an unsharded teacher."""
 
     def __post_init__(self) -> None:
         _check_literals("train", self)
@@ -482,7 +486,8 @@ def format_config(cfg: RunConfig) -> str:
 
 # Fields that may differ between a run and its resumption.
 _RESUME_FREE = {"out", "log.every_steps", "log.tqdm", "log.token_metrics", "sampling.cuda_graph",
-                "sampling.share_prefix", "sampling.rollout_threads", "checkpoint.dtype", "dist.timeout_minutes"}
+                "sampling.share_prefix", "sampling.rollout_threads", "train.overlap_teacher_prompts",
+                "checkpoint.dtype", "dist.timeout_minutes"}
 
 
 def config_diff(a: RunConfig, b: RunConfig, ignore=_RESUME_FREE) -> list[str]:

@@ -15,7 +15,10 @@ docs/method.md):
      whole step (all micro-batches and ranks) and picks the loss's denominator (``train.loss_norm``).
   4. ``loss_and_backward``, per micro-batch: teacher scoring (frozen, eval, no grad, the same ids),
      student forward, the method's fused loss on (hidden states, LM-head weight) with row i
-     predicting token i+1, backward with gradient sync only on the last micro-batch.
+     predicting token i+1, backward with gradient sync only on the last micro-batch. With
+     ``train.overlap_teacher_prompts`` (CPU, off by default) the teacher's forward over the prompts
+     ran in a second thread during step 2 (``start_teacher_prompts``, distill/teacher_prompts.py),
+     and here it scores only the completions.
   5. ``optimizer_step``: the step's loss and the global gradient norm must be finite (else
      ``NonFiniteError``, before anything is applied), then clipping, AdamW and the linear schedule.
   6. ``log_step`` (rank 0): a line per step, ``RUN/metrics.jsonl``, a tqdm bar; ``save_checkpoints``
@@ -48,6 +51,7 @@ import torch
 import losses
 import rollout
 from distill import distributed as dd
+from distill import teacher_prompts
 from distill.batcher import Batcher, Row, derive_seed
 from distill.checkpoint import (
     atomic_write_text,
@@ -213,6 +217,11 @@ def setup(cfg: RunConfig, *, resume: str | None = None, overwrite: bool = False,
     m = method(cfg.method)
     d = dd.setup(None if cfg.model.device == "auto" else cfg.model.device, timeout_minutes=cfg.dist.timeout_minutes)
     dtype = compute_dtype(cfg, d.device)
+    if cfg.train.overlap_teacher_prompts and m.needs_teacher and (d.device.type != "cpu"
+                                                                   or (cfg.model.teacher_fsdp and d.enabled)):
+        raise ValueError(f"train.overlap_teacher_prompts=true needs a CPU run with an unsharded teacher, the run's "
+                         f"device is {d.device}" + (" and its teacher is FSDP-sharded (model.teacher_fsdp)"
+                                                    if cfg.model.teacher_fsdp and d.enabled else ""))
     if cfg.sampling.cuda_graph and d.device.type != "cuda":
         raise ValueError(f"sampling.cuda_graph=true needs a CUDA device, the run's device is {d.device} "
                          "(leave it unset: CUDA graphs are on exactly when the device is CUDA)")
@@ -372,11 +381,28 @@ def normalisation(run: Run, batches: list[MicroBatch]) -> tuple[float | None, fl
     return None, 1.0 / run.accum, n_valid, n_tokens  # legacy: TRL's per-micro-batch mean / accumulation
 
 
-def loss_and_backward(run: Run, batches: list[MicroBatch], num_tokens, scale: float):
+def start_teacher_prompts(run: Run, mbs: list[list[Row]]):
+    """With ``train.overlap_teacher_prompts`` and a step that samples: the teacher's forward over each
+    micro-batch's prompts, started in a background thread (distill/teacher_prompts.py); else None."""
+    cfg = run.cfg
+    if not (cfg.train.overlap_teacher_prompts and run.teacher is not None and any(r.on_policy for mb in mbs
+                                                                                  for r in mb)):
+        return None
+    prompts = [[list(run.examples[r.example].prompt_ids) for r in mb] for mb in mbs]
+    rooms = [max(max(cfg.sampling.max_new_tokens, len(run.examples[r.example].answer_ids)) for r in mb)
+             for mb in mbs]
+    return teacher_prompts.start(run.teacher, prompts, rooms, run.pad)
+
+
+def loss_and_backward(run: Run, batches: list[MicroBatch], num_tokens, scale: float, prompts=None):
     """Teacher scoring, student forward, the method's loss and backward per micro-batch: returns the
-    step's (``StepTotals`` of this rank, teacher seconds, student seconds)."""
+    step's (``StepTotals`` of this rank, teacher seconds, student seconds). ``prompts``: the future
+    of ``start_teacher_prompts`` (the teacher then scores only the completions), or None."""
     cfg, d, student, teacher = run.cfg, run.d, run.student, run.teacher
     totals, t_teacher, t_student = StepTotals(), 0.0, 0.0
+    ts = _sync(d.device)
+    scored = prompts.result() if prompts is not None else None  # waits for the thread, re-raises its error
+    t_teacher += _sync(d.device) - ts
     for i, b in enumerate(batches):
         dd.set_grad_sync(student, i == len(batches) - 1)
         targets = b.tokens[:, 1:]
@@ -384,7 +410,8 @@ def loss_and_backward(run: Run, batches: list[MicroBatch], num_tokens, scale: fl
         h_t = w_t = None
         if teacher is not None:
             with torch.no_grad():
-                h_t = teacher.hidden_states(b.tokens, b.attn)[:, :-1]  # (B, T-1, K)
+                h_t = (teacher.hidden_states(b.tokens, b.attn) if scored is None
+                       else teacher_prompts.hidden_states(teacher, scored[i], b.tokens, b.attn))[:, :-1]  # (B, T-1, K)
                 w_t = teacher.lm_head_weight  # (V, K)
         tt = _sync(d.device)
         t_teacher += tt - ts
@@ -478,11 +505,12 @@ def train_step(run: Run, step: int) -> dict:
     d = run.d
     t0 = _sync(d.device)
     mbs = run.batcher.rank_micro_batches(step)
+    prompts = start_teacher_prompts(run, mbs)
     sampled = rollout_phase(run, step, mbs)
     t_rollout = _sync(d.device) - t0
     batches = micro_batches(run, mbs, sampled)
     num_tokens, scale, n_valid, n_tokens = normalisation(run, batches)
-    totals, t_teacher, t_student = loss_and_backward(run, batches, num_tokens, scale)
+    totals, t_teacher, t_student = loss_and_backward(run, batches, num_tokens, scale, prompts)
     totals = totals.all_reduce(d)
     to = _sync(d.device)
     grad_norm, lr = optimizer_step(run, step, totals)
