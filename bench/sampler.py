@@ -16,6 +16,8 @@ Figures (same process, same weights, same prompts: 8 ragged left-padded prompts 
       (the default) / without (``share_prefix=False``), and with ``--baseline DIR`` (a source tree of an
       older commit, e.g. ``git archive HEAD | tar -x -C DIR``) the same rollouts through that tree's
       ``rollout`` and ``distill/model.py`` in this process, with whether its tokens are identical.
+      ``--rollout-threads N`` runs this tree's S7 rollouts at ``num_threads=N`` (the trainer's
+      ``sampling.rollout_threads``) while the baseline keeps the process's thread count.
   SD  with ``--baseline``: one cached decode step (B 8, a 700-token context) of this tree's model and of
       the baseline's, same weights, 30 interleaved rounds of 50 steps: the median of the per-round
       ratios baseline / ours, and whether the logits are identical (the decode forward alone, which the
@@ -200,6 +202,9 @@ def main():
     ap.add_argument("--skip-hf", action="store_true")
     ap.add_argument("--baseline", default=None, help="S7: an older source tree to time side by side")
     ap.add_argument("--only-s7", action="store_true", help="run S7 alone")
+    ap.add_argument("--rollout-threads", type=int, default=None,
+                    help="S7: this tree's rollouts at num_threads=N (the trainer's sampling.rollout_threads); "
+                         "the baseline keeps the process's threads")
     args = ap.parse_args()
 
     device = torch.device(args.device)
@@ -217,7 +222,7 @@ def main():
 
     rows, res = [], {"bench": "sampler", "device": torch.cuda.get_device_name(device) if device.type == "cuda"
                      else "cpu", "preset": args.preset, "dtype": args.dtype, "cuda_graph": graph,
-                     "threads": torch.get_num_threads()}
+                     "threads": torch.get_num_threads(), "rollout_threads": args.rollout_threads}
 
     # ---- S7: GPT-Driver-length prompts with a shared prefix (and an older tree side by side) ------
     gd = gpt_driver_prompts(8, vocab, seed=7)
@@ -229,9 +234,10 @@ def main():
         base_model = base_model.to(dtype).eval()
         base_model.load_state_dict(model.state_dict())
     for mode, kw in (("sampled", dict(temperature=0.9, seed=list(range(8)))), ("greedy", dict(temperature=0))):
-        fns7 = {"shared": lambda kw=kw: generate(model, gd, max_new_tokens=160, cuda_graph=graph, **kw),
+        nt = args.rollout_threads
+        fns7 = {"shared": lambda kw=kw: generate(model, gd, max_new_tokens=160, cuda_graph=graph, num_threads=nt, **kw),
                 "unshared": lambda kw=kw: generate(model, gd, max_new_tokens=160, cuda_graph=graph, share_prefix=False,
-                                                   **kw)}
+                                                   num_threads=nt, **kw)}
         if args.baseline:
             fns7["baseline"] = lambda kw=kw: base_generate(base_model, gd, max_new_tokens=160, **kw)
         t = best_times(fns7, device, args.repeats)
