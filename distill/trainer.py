@@ -217,11 +217,12 @@ def setup(cfg: RunConfig, *, resume: str | None = None, overwrite: bool = False,
     m = method(cfg.method)
     d = dd.setup(None if cfg.model.device == "auto" else cfg.model.device, timeout_minutes=cfg.dist.timeout_minutes)
     dtype = compute_dtype(cfg, d.device)
-    if cfg.train.overlap_teacher_prompts and m.needs_teacher and (d.device.type != "cpu"
-                                                                   or (cfg.model.teacher_fsdp and d.enabled)):
-        raise ValueError(f"train.overlap_teacher_prompts=true needs a CPU run with an unsharded teacher, the run's "
-                         f"device is {d.device}" + (" and its teacher is FSDP-sharded (model.teacher_fsdp)"
-                                                    if cfg.model.teacher_fsdp and d.enabled else ""))
+    if cfg.train.overlap_teacher_prompts and m.needs_teacher:
+        why = ([f"the run's device is {d.device}"] if d.device.type != "cpu" else []) + (
+            ["its teacher is FSDP-sharded (model.teacher_fsdp)"] if cfg.model.teacher_fsdp and d.enabled else [])
+        if why:
+            raise ValueError("train.overlap_teacher_prompts=true needs a CPU run with an unsharded teacher: "
+                             + " and ".join(why))
     if cfg.sampling.cuda_graph and d.device.type != "cuda":
         raise ValueError(f"sampling.cuda_graph=true needs a CUDA device, the run's device is {d.device} "
                          "(leave it unset: CUDA graphs are on exactly when the device is CUDA)")

@@ -73,3 +73,19 @@ def test_training_with_the_overlap_matches_training_without_it(method, fixture_d
         assert math.isfinite(a["loss"]) and a["on_policy"] == 1.0
         assert a["valid_tokens"] == b["valid_tokens"]  # the same rollouts
         assert abs(a["loss"] - b["loss"]) <= 1e-5 * abs(a["loss"]) + 1e-7, (a["loss"], b["loss"])
+
+
+def test_the_overlap_is_refused_off_the_cpu_and_with_a_sharded_teacher(fixture_data_dir, sft_teacher_dir, tmp_path,
+                                                                       monkeypatch):
+    from distill import distributed as dd
+    from distill.trainer import setup
+
+    cfg = tiny_cfg("gkd", fixture_data_dir, str(tmp_path / "run"), teacher=sft_teacher_dir,
+                   overlap_teacher_prompts=True)
+    for dist, why in ((dd.Dist(device=torch.device("cuda")), "the run's device is cuda"),
+                      (dd.Dist(world_size=2), r"its teacher is FSDP-sharded \(model.teacher_fsdp\)")):
+        monkeypatch.setattr(dd, "setup", lambda *a, dist=dist, **k: dist)
+        with pytest.raises(ValueError, match="overlap_teacher_prompts=true needs a CPU run with an unsharded "
+                                             f"teacher: {why}"):
+            setup(dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, teacher_fsdp=True)))
+    assert not (tmp_path / "run").exists()  # refused before the run directory is made
