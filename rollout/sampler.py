@@ -52,9 +52,10 @@ raises. Its tokens and log-probs are then those of a process at that many thread
 caller's count. At a small model's size a decode op is a few microseconds of work, less than waking
 a second OpenMP thread costs under ``OMP_WAIT_POLICY=PASSIVE`` (the project's setting), so one
 thread decodes up to 1.4x faster than two (the tiny student at batch 1-8); at hidden size 256 and
-batch 8, or at batch 16, two threads are as fast or faster (BENCHMARKS.md, "Threads"). The floats can differ from those at the caller's count (a matmul over
-6 rows splits its work differently over two threads than over one), so it is off unless asked for:
-the trainer passes ``sampling.rollout_threads`` (1 in the tiny preset).
+batch 8, or at batch 16, two threads are as fast or faster (BENCHMARKS.md, "Threads"). The floats
+can differ from those at the caller's count (a matmul over 6 rows splits its work differently over
+two threads than over one), so it is off unless asked for: the trainer passes
+``sampling.rollout_threads`` (1 in the tiny preset).
 
 CUDA graphs (``cuda_graph=True``, CUDA only; ``None`` = on when the device is CUDA): the decode
 step runs as a captured torch.cuda.CUDAGraph, replayed per token with the token and position
