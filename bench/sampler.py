@@ -233,8 +233,8 @@ def main():
             base_model = base_cls(cfg, seed=0)
         base_model = base_model.to(dtype).eval()
         base_model.load_state_dict(model.state_dict())
+    nt = args.rollout_threads
     for mode, kw in (("sampled", dict(temperature=0.9, seed=list(range(8)))), ("greedy", dict(temperature=0))):
-        nt = args.rollout_threads
         fns7 = {"shared": lambda kw=kw: generate(model, gd, max_new_tokens=160, cuda_graph=graph, num_threads=nt, **kw),
                 "unshared": lambda kw=kw: generate(model, gd, max_new_tokens=160, cuda_graph=graph, share_prefix=False,
                                                    num_threads=nt, **kw)}

@@ -9,9 +9,9 @@ tiny preset (tiny-student, batch 4 = 2 x 2, T=0.9), on-policy share ``--lmbda`` 
 is sampled, the step that D4 times), the rollouts at ``--rollout-threads`` intra-op threads (default:
 the preset's ``sampling.rollout_threads``, 1; ``none``: the process's), with
 ``--overlap-teacher-prompts`` the teacher's prompts scored during the rollout
-(``train.overlap_teacher_prompts``). Prints a table of the mean
-seconds per phase (rollout, teacher scoring, student forward+backward, optimizer) over the steps
-after the first (warm-up), their shares of the step, and last one JSON line with the figures.
+(``train.overlap_teacher_prompts``). Prints a table of the mean seconds per phase (rollout, teacher
+scoring, student forward+backward, optimizer) over the steps after the first (warm-up), their
+shares of the step, and last one JSON line with the figures.
 """
 import argparse
 import dataclasses

@@ -12,10 +12,11 @@ out as ``teacher.hidden_states(tokens, attn)`` does: (B, T, K), row b = [prompt 
 
 The keys each real token attends to and the positions are those of the full forward, so the
 hidden states are the same up to float reduction order: the prompt is one matmul and one
-attention call, the completion another, against one over the whole row (within ~1e-6 in fp32,
-``tests/test_train.py``). That changes the loss in its last digits, which is why the option is off
-by default. It needs a teacher whose forward runs no collectives (not FSDP-sharded) on the CPU,
-where a second thread has a core of its own to run on.
+attention call, the completion another, against one over the whole row (1.2-1.4e-6 at most on
+hidden states of magnitude ~3.5 in fp32, tiny models; ``tests/test_teacher_prompts.py`` checks
+1e-5). That changes the loss in its last digits, which is why the option is off by default. It
+needs a teacher whose forward runs no collectives (not FSDP-sharded) on the CPU, where a second
+thread has a core of its own to run on.
 """
 from __future__ import annotations
 
@@ -24,7 +25,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 
 import torch
 
-from rollout import KVCache
+from rollout import KVCache, left_pad
 
 __all__ = ["PromptScores", "start", "score_prompts", "hidden_states"]
 
@@ -42,13 +43,8 @@ def score_prompts(teacher, prompts: list[list[int]], room: int, pad_token_id: in
     """The teacher's cached forward over ``prompts`` (B lists, any lengths), leaving ``room`` cache
     slots for what follows them. Call under ``torch.no_grad()``."""
     param = next(teacher.parameters())
-    B, P = len(prompts), max(len(p) for p in prompts)
-    ids = torch.full((B, P), pad_token_id, dtype=torch.long)
-    valid = torch.zeros(B, P, dtype=torch.bool)
-    for b, p in enumerate(prompts):
-        ids[b, P - len(p):] = torch.as_tensor(p, dtype=torch.long)
-        valid[b, P - len(p):] = True
-    ids, valid = ids.to(param.device), valid.to(param.device)
+    ids, valid = (t.to(param.device) for t in left_pad(prompts, pad_token_id))  # (B, P)
+    B, P = ids.shape
     num_layers, num_kv, head_dim = teacher.kv_layout()
     cache = KVCache(num_layers, B, P + room, num_kv, head_dim, dtype=param.dtype, device=param.device)
     cache.open(valid)

@@ -6,8 +6,16 @@ the cache it is handed; ``rollout.GraphPool`` keeps CUDA graphs of the decode st
 (``cuda_graph=True``). This package imports torch only (never ``distill``).
 """
 from rollout.kv_cache import KVCache
-from rollout.sampler import GraphPool, Rollout, cache_bucket, generate, resolve_cuda_graph, shared_prefix_length
+from rollout.sampler import (
+    GraphPool,
+    Rollout,
+    cache_bucket,
+    generate,
+    left_pad,
+    resolve_cuda_graph,
+    shared_prefix_length,
+)
 from rollout.sampling import sampling_logprobs, select_tokens
 
-__all__ = ["GraphPool", "KVCache", "Rollout", "cache_bucket", "generate", "resolve_cuda_graph", "sampling_logprobs",
-           "select_tokens", "shared_prefix_length"]
+__all__ = ["GraphPool", "KVCache", "Rollout", "cache_bucket", "generate", "left_pad", "resolve_cuda_graph",
+           "sampling_logprobs", "select_tokens", "shared_prefix_length"]

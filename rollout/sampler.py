@@ -125,7 +125,7 @@ import torch
 from rollout.kv_cache import KVCache
 from rollout.sampling import NoiseBlocks, check_sampling_args, select_tokens
 
-__all__ = ["Rollout", "generate", "GraphPool", "cache_bucket", "resolve_cuda_graph"]
+__all__ = ["Rollout", "generate", "GraphPool", "cache_bucket", "left_pad", "resolve_cuda_graph"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -159,7 +159,9 @@ class Rollout:
         return self.prompt_mask | self.completion_mask
 
 
-def _left_pad(prompts: Sequence[Sequence[int]], pad_token_id: int):
+def left_pad(prompts: Sequence[Sequence[int]], pad_token_id: int):
+    """(ids (B, P) long, valid (B, P) bool): the prompts left-padded to the longest, P; the layout of
+    the prefill (step 1 of the module docstring), whose positions are ``valid.cumsum(-1) - 1``."""
     if not isinstance(prompts, (list, tuple)) or not prompts:
         raise ValueError("prompts must be a non-empty list of token-id lists")
     lens = []
@@ -259,14 +261,14 @@ def generate(model, prompts: Sequence[Sequence[int]], *, max_new_tokens: int, te
         use_graph = resolve_cuda_graph(cuda_graph, device)
         if use_graph and device.type not in _GraphStep.device_types:
             raise ValueError(f"cuda_graph=True needs a CUDA device, got {device}")
-        prompt_ids, prompt_valid = _left_pad(prompts, pad_token_id)  # (B, P)
+        prompt_ids, prompt_valid = left_pad(prompts, pad_token_id)  # (B, P)
         B, P = prompt_ids.shape
         own_generators = seed is not None  # generators made here: nobody sees their state afterwards
         generator = _generators(seed, generator, B, device)
         M = max_new_tokens
         Lp = shared_prefix_length(prompts) if share_prefix else 0  # the shared block (step 2 of the docstring)
         if Lp:
-            suffix_ids, suffix_valid = _left_pad([p[Lp:] for p in prompts], pad_token_id)  # (B, Ps)
+            suffix_ids, suffix_valid = left_pad([p[Lp:] for p in prompts], pad_token_id)  # (B, Ps)
             suffix_ids, suffix_valid = suffix_ids.to(device), suffix_valid.to(device)
         slots = Lp + (suffix_ids.shape[1] if Lp else P) + M
         prompt_ids, prompt_valid = prompt_ids.to(device), prompt_valid.to(device)

@@ -745,7 +745,6 @@ def test_noise_blocks_equal_per_step_draws(shared):
     assert not NoiseBlocks.supported(None)
 
 
-
 class ThreadsSeen(CounterModel):
     """CounterModel that records torch.get_num_threads() at every forward; ``fail_at`` raises."""
 
