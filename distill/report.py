@@ -12,7 +12,9 @@
     expert replay as a row;
   * ``controls``: the capacity control and the learning-rate sweep, where the recipe ran them;
   * ``sweeps``: the val sweep of every training run; ``findings``: ``[{"id", "holds", "text"}]``;
-  * ``stage_seconds``, ``wall_seconds``, ``figures``.
+  * ``stage_seconds``, ``wall_seconds``, ``figures``;
+  * ``machine``: the machine that wrote the report (``machine_info``). On the CPU a model's floats
+    depend on the machine's kernels, so a rerun elsewhere can give other digits for the same seeds.
 Every path in it is relative to the run directory, so a script re-derives every figure from it.
 
 The findings are computed from the numbers (the paper's three: ordering, closeness, dynamics, and
@@ -25,11 +27,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
+import platform
 from pathlib import Path
 
 from planning_eval.files import atomic_path, atomic_write_text
 
-__all__ = ["write_report", "findings", "aggregate", "METRICS", "CLOSED_METRICS", "COLLAPSE_RATE"]
+__all__ = ["write_report", "machine_info", "findings", "aggregate", "METRICS", "CLOSED_METRICS", "COLLAPSE_RATE"]
 
 _TITLES = {"teacher": "Teacher", "gkd": "GKD student", "rl": "RL student", "sft_student": "SFT student",
            "student_init": "Student before distillation", "constant_velocity": "Constant velocity",
@@ -559,6 +563,38 @@ def _aggregate_table(agg: dict, metrics: dict, names) -> list[str]:
     return lines
 
 
+def machine_info() -> dict:
+    """What the report records of the machine writing it: OS, architecture, CPU (its model name and,
+    on Linux x86, family and model numbers from /proc/cpuinfo), cores, torch's CPU capability (the
+    vector kernels it runs: AVX2, AVX512, ...), Python, torch, and the GPU if one is visible."""
+    import torch
+
+    cpu = platform.processor() or None
+    try:
+        with open("/proc/cpuinfo") as f:
+            info = dict(line.split(":", 1) for line in f.read().split("\n\n")[0].splitlines() if ":" in line)
+        info = {k.strip(): v.strip() for k, v in info.items()}
+        if "model name" in info:
+            cpu = info["model name"] + (f" (family {info['cpu family']}, model {info['model']})"
+                                        if "cpu family" in info and "model" in info else "")
+    except OSError:
+        pass
+    return {"system": platform.system(), "arch": platform.machine(), "cpu": cpu, "cores": os.cpu_count(),
+            "cpu_capability": torch.backends.cpu.get_cpu_capability(), "python": platform.python_version(),
+            "torch": torch.__version__,
+            "gpu": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None}
+
+
+def _machine_line(m: dict) -> str:
+    parts = [f"{m['system']} {m['arch']}", m["cpu"] or "CPU unknown", f"{m['cores']} cores",
+             f"torch CPU capability {m['cpu_capability']}", f"Python {m['python']}", f"torch {m['torch']}"]
+    if m["gpu"]:
+        parts.append(f"GPU {m['gpu']}")
+    return ("Written on: " + ", ".join(parts) + ". Stages reused from an earlier invocation ran where it ran. "
+            "On the CPU these models' floats depend on the machine's kernels, so another machine can give "
+            "other digits for the same seeds.")
+
+
 def write_report(out: Path, recipe, results: dict, *, wall_seconds: float | None = None) -> dict:
     """Write report.json / report.md / figures for a finished pipeline run; returns the report dict."""
     from distill.pipeline import constant_velocity_metrics
@@ -603,6 +639,7 @@ def write_report(out: Path, recipe, results: dict, *, wall_seconds: float | None
         "rows": rows, "aggregate": agg, "closed_loop": closed, "controls": controls,
         "sweeps": sweeps, "findings": facts, "stage_seconds": stage_seconds,
         "wall_seconds": None if wall_seconds is None else round(wall_seconds, 1), "figures": figures,
+        "machine": machine_info(),
     }
     write_json(out / "report.json", report, indent=1)
 
@@ -625,6 +662,8 @@ def write_report(out: Path, recipe, results: dict, *, wall_seconds: float | None
         f"{list(recipe.teacher_seeds)}" + (" (the teacher row is a single seed)" if n_t == 1 else "")
         + f". {report['seeds']['covers'][0].upper() + report['seeds']['covers'][1:]}. Cells: mean ± sample "
         "standard deviation over the seeds.",
+        "",
+        _machine_line(report["machine"]),
         "",
         "## Open loop (test split), mean ± sd over seeds",
         "",

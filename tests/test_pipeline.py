@@ -30,6 +30,12 @@ def test_smoke_recipe_runs_every_stage_and_reports_every_row(smoke_run):
         assert json.loads(marker.read_text())["seconds"] >= 0
     on_disk = json.loads((out / "report.json").read_text())
     assert on_disk == json.loads(json.dumps(report))
+    import torch  # the machine that wrote the report, in report.json and in report.md's head
+    machine = on_disk["machine"]
+    assert set(machine) == {"system", "arch", "cpu", "cores", "cpu_capability", "python", "torch", "gpu"}
+    assert machine["torch"] == torch.__version__ and machine["cores"] >= 1
+    assert machine["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+    assert f"torch CPU capability {machine['cpu_capability']}" in (out / "report.md").read_text()
     # one row per model and seed: the teacher per teacher seed, the students per student seed
     seeds = {(r["name"], r["seed"]) for r in on_disk["rows"]}
     assert seeds == ({("teacher", 0), ("constant_velocity", None)}
