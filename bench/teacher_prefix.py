@@ -6,7 +6,8 @@ Issue 16's lever "the teacher's scoring can reuse a prefix cache": every GPT-Dri
 with the same system message, so the teacher could run it once per micro-batch and score the rest
 of each row against its K/V. For each teacher shape and micro-batch size below: random weights, B
 rows of a GPT-Driver-length prompt (250 shared tokens + 250-450 of each row's own, as S7) and 128
-completion tokens, right-padded as the trainer's micro-batches are.
+completion tokens, laid out as the trainer's micro-batches are (``distill.data.collate``: right-padded
+to a multiple of 64 columns).
   * whole: ``model.hidden_states(tokens, attn)``, what the trainer runs (one causal forward over
     the right-padded rows: SDPA's causal kernel without a mask);
   * shared: the prefix through the model at batch 1 into a ``rollout.KVCache``
@@ -28,6 +29,7 @@ import torch
 from _common import print_figures  # also puts the repository root on sys.path
 from sampler import PRESETS, gpt_driver_prompts, round_times
 
+from distill.data import collate
 from distill.model import CausalLM, Qwen3Config
 from distill.presets import model_preset
 from rollout import KVCache, shared_prefix_length
@@ -37,16 +39,6 @@ MODELS = {  # name -> its config
     "tiny (hidden 256)": lambda: Qwen3Config(**PRESETS["tiny"], rope_theta=1e6, initializer_range=0.1),
 }
 CASES = [("tiny-teacher", 2), ("tiny-teacher", 4), ("tiny (hidden 256)", 2)]
-
-
-def right_padded(rows: list[list[int]]) -> tuple[torch.Tensor, torch.Tensor]:
-    T = max(map(len, rows))
-    tokens = torch.zeros(len(rows), T, dtype=torch.long)  # (B, T)
-    attn = torch.zeros(len(rows), T, dtype=torch.bool)  # (B, T)
-    for b, r in enumerate(rows):
-        tokens[b, :len(r)] = torch.tensor(r)
-        attn[b, :len(r)] = True
-    return tokens, attn
 
 
 def score_shared(model: CausalLM, tokens: torch.Tensor, attn: torch.Tensor, lp: int) -> torch.Tensor:
@@ -76,8 +68,8 @@ def main() -> None:
         model, vocab = CausalLM(cfg, seed=0).eval(), cfg.vocab_size
         prompts = gpt_driver_prompts(batch, vocab, seed=7)
         g = torch.Generator().manual_seed(11)
-        tokens, attn = right_padded([p + torch.randint(1, vocab, (args.completion,), generator=g).tolist()
-                                     for p in prompts])
+        completions = [torch.randint(1, vocab, (args.completion,), generator=g).tolist() for _ in prompts]
+        tokens, attn, _ = collate(prompts, completions, 0)  # the trainer's micro-batch layout
         lp = shared_prefix_length(prompts)
         with torch.no_grad():
             fns = {"whole": lambda: model.hidden_states(tokens, attn),
