@@ -6,7 +6,7 @@ TORCH_SPEC ?= torch==2.13.0
 # any other process (a 0.7 s GKD step took 13 s; BENCHMARKS.md, "Threads").
 OMP_ENV ?= OMP_NUM_THREADS=2 OMP_WAIT_POLICY=PASSIVE
 
-.PHONY: install test lint mini smoke bench gpu-check
+.PHONY: install test lint mini smoke bench gpu-check gpu-wheels
 
 install:
 	$(PYTHON) -m pip install -q $(TORCH_SPEC)
@@ -25,7 +25,11 @@ mini: install
 smoke: install
 	$(OMP_ENV) $(PYTHON) -m distill.pipeline --recipe smoke --out runs/smoke
 
-# The GPU acceptance check (bench/gpu_check.py, ~5-8 min on one H100 / H200; on a CPU it runs its stand-ins).
-# TORCH_SPEC=torch keeps a CUDA build of torch that is already installed.
-gpu-check: install
+# The GPU acceptance check (bench/gpu_check.py, ~6 min on one H100 / H200; on a CPU it runs its stand-ins). It runs
+# offline from the tree on the node's own torch and installs nothing from an index: what the node lacks comes from
+# the wheels of `make gpu-wheels` (run where there is network; PY=3.11 for a node with another Python).
+gpu-check:
 	$(PYTHON) bench/gpu_check.py --out runs/gpu_check
+
+gpu-wheels:
+	PY=$(or $(PY),3.12) bench/gpu_wheels.sh gpu_wheels
