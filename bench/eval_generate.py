@@ -105,7 +105,8 @@ def main():
                                       args.init_std)
         tokenizer = load_tokenizer(ckpt)
         ours = CausalLM.from_pretrained(ckpt, dtype=dtype, device=device).eval()
-        hfs = {attn: AutoModelForCausalLM.from_pretrained(ckpt, dtype=dtype, attn_implementation=attn)
+        hfs = {attn: AutoModelForCausalLM.from_pretrained(ckpt, dtype=dtype, attn_implementation=attn,
+                                                        trust_remote_code=False)
                .to(device).eval() for attn in args.hf_attn.split(",")}
         records = planning_eval.load_messages(split_file(data, "val"))
     prompts = [render(tokenizer, r["messages"])[0] for r in records]

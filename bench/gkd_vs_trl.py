@@ -109,8 +109,10 @@ def child_trl(work: str, lmbda: float, steps: int) -> dict:
     rows = [{"input_ids": list(e.prompt_ids) + list(e.answer_ids),
              "completion_mask": [0] * len(e.prompt_ids) + [1] * len(e.answer_ids), "prompt": "-"}
             for e in examples(work)]
-    student = AutoModelForCausalLM.from_pretrained(os.path.join(work, "student"), dtype=torch.float32)
-    teacher = AutoModelForCausalLM.from_pretrained(os.path.join(work, "teacher"), dtype=torch.float32)
+    student = AutoModelForCausalLM.from_pretrained(os.path.join(work, "student"), dtype=torch.float32,
+                                                   trust_remote_code=False)
+    teacher = AutoModelForCausalLM.from_pretrained(os.path.join(work, "teacher"), dtype=torch.float32,
+                                                   trust_remote_code=False)
     args = GKDConfig(output_dir=os.path.join(work, f"trl_{os.getpid()}"), per_device_train_batch_size=2,
                      gradient_accumulation_steps=2, learning_rate=LR, lr_scheduler_type="linear", warmup_steps=0,
                      weight_decay=0.0, max_grad_norm=1.0, max_steps=steps, lmbda=lmbda, beta=BETA,

@@ -21,8 +21,22 @@ Rules (``distill.run_setup``):
   3. Evaluation renders with the checkpoint's own saved template, which after training is the
      teacher's.
 
-A template is recognised by what it renders for a probe chat (``template_kind``), not by its text,
-so a real Qwen3 checkpoint's long stock template counts as ``qwen3``.
+A template is recognised (``template_kind``) by its exact text when it is one this module writes,
+else by what it renders for a set of probe chats shaped like the project's (system / user /
+assistant, with and without the generation prompt, multi-turn, without a system turn, a
+GPT-Driver-like frame, a long prompt, unusual characters): every rendering must equal the kind's
+own, so a template that renders a short probe like ``qwen3`` but changes real prompts is of no
+kind, while a real Qwen3 checkpoint's long stock template still counts as ``qwen3``. The probes
+avoid what Qwen3's stock template treats specially (think tags in an answer, an answer starting
+with a newline, tool turns), where it and ``QWEN3_TEMPLATE`` part ways on purpose.
+
+A probe is rendered twice: first by ``render_bounded``, a sandbox like transformers' (the same
+Jinja options, filters and globals) that counts the steps of a rendering (loop iterations,
+calls, filters) and stops one past ``RENDER_STEP_LIMIT`` with a ``ChatTemplateError``, so a
+template that never finishes is an error naming the cause instead of a hung run; then, once it
+has finished there, by the tokenizer's ``apply_chat_template``, the rendering training uses.
+A rendering in a thread with a timeout would leave the thread spinning; a step count stops the
+work itself.
 
 What is supervised around the end of an answer: every token the template writes for the
 assistant turn after the generation prompt, on ground-truth rows ``{A}<|im_end|>\\n`` (the ``\\n``
@@ -33,8 +47,14 @@ generation reads it, because every generation stops at ``<|im_end|>``.
 """
 from __future__ import annotations
 
-__all__ = ["CHAT_TEMPLATES", "QWEN3_NOTHINK_TEMPLATE", "QWEN3_TEMPLATE", "template_kind", "set_chat_template",
-           "check_student_template"]
+import contextvars
+import functools
+import json
+import re
+from datetime import datetime
+
+__all__ = ["CHAT_TEMPLATES", "QWEN3_NOTHINK_TEMPLATE", "QWEN3_TEMPLATE", "ChatTemplateError", "RENDER_STEP_LIMIT",
+           "render_bounded", "template_kind", "set_chat_template", "check_student_template"]
 
 # LLaMA-Factory's qwen3_nothink: ChatML, the generation prompt is the bare assistant header.
 QWEN3_NOTHINK_TEMPLATE = (
@@ -69,37 +89,240 @@ QWEN3_TEMPLATE = (
 
 CHAT_TEMPLATES = {"qwen3_nothink": QWEN3_NOTHINK_TEMPLATE, "qwen3": QWEN3_TEMPLATE}
 
-# What each kind renders for a probe conversation: (prompt with the generation prompt, full chat).
-_PROBE = [{"role": "system", "content": "S"}, {"role": "user", "content": "U"}, {"role": "assistant", "content": "A"}]
-_HEAD = "<|im_start|>system\nS<|im_end|>\n<|im_start|>user\nU<|im_end|>\n<|im_start|>assistant\n"
-_EXPECTED = {
-    "qwen3_nothink": (_HEAD, _HEAD + "A<|im_end|>\n"),
-    "qwen3": (_HEAD + "<think>\n\n</think>\n\n", _HEAD + "<think>\n\n</think>\n\nA<|im_end|>\n"),
-}
+# ---- bounded rendering --------------------------------------------------------------------------
+RENDER_STEP_LIMIT = 100_000  # a probe takes a few hundred steps under Qwen3's stock template
+_SIZE_LIMIT = 1_000_000  # the largest string / list a `*` may build, and the longest output
+
+
+class ChatTemplateError(ValueError):
+    """A chat template that does not finish rendering within the step limit (or builds a huge value)."""
+
+
+_STEPS: contextvars.ContextVar[list | None] = contextvars.ContextVar("chat_template_steps", default=None)
+_STEP_FILTER = "_rendering_steps"  # the filter wrapped around every {% for %} iterable
+
+
+def _step(n: int = 1) -> None:
+    budget = _STEPS.get()
+    if budget is None:
+        return
+    budget[0] -= n
+    if budget[0] < 0:
+        raise ChatTemplateError(f"chat template did not finish rendering within {RENDER_STEP_LIMIT} steps "
+                                "(loop iterations, calls and filters): a loop that does not end?")
+
+
+class _Counted:
+    """An iterable that counts one step per item it yields; its length is the wrapped one's, so
+    ``loop.length`` / ``loop.last`` behave as without it."""
+
+    def __init__(self, iterable) -> None:
+        self._iterable = iterable
+
+    def __iter__(self):
+        for item in self._iterable:
+            _step()
+            yield item
+
+    def __len__(self) -> int:
+        return len(self._iterable)
+
+
+@functools.lru_cache(maxsize=1)
+def _environment():
+    """A Jinja sandbox that renders as transformers' chat-template sandbox does (immutable sandbox,
+    trim_blocks, lstrip_blocks, loop controls, the ``generation`` tag, ``tojson``, ``raise_exception``,
+    ``strftime_now``) and counts the steps of each rendering: every ``{% for %}`` iterable passes
+    through a counting filter (added by the code generator, so a template cannot shadow it), every
+    call and every filter costs a step, a filter refuses an int argument above a million (``slice``,
+    ``batch``, ``center`` and ``indent`` would loop or allocate that much), and ``*`` / ``**`` / string
+    ``%`` refuse results beyond the size limit."""
+    import jinja2
+    from jinja2 import nodes
+    from jinja2.compiler import CodeGenerator
+    from jinja2.ext import Extension, loopcontrols
+    from jinja2.sandbox import MAX_RANGE, ImmutableSandboxedEnvironment
+
+    class CountingCodeGenerator(CodeGenerator):
+        def visit_Template(self, node, frame=None):
+            for loop in node.find_all(nodes.For):  # before the filters a template uses are collected
+                loop.iter = nodes.Filter(loop.iter, _STEP_FILTER, [], [], None, None)
+            super().visit_Template(node, frame)
+
+    class GenerationTag(Extension):
+        """``{% generation %}...{% endgeneration %}`` (transformers marks assistant text with it):
+        renders its body unchanged."""
+
+        tags = {"generation"}
+
+        def parse(self, parser):
+            lineno = next(parser.stream).lineno
+            body = parser.parse_statements(("name:endgeneration",), drop_needle=True)
+            return nodes.CallBlock(self.call_method("_body"), [], [], body).set_lineno(lineno)
+
+        def _body(self, caller):
+            return caller()
+
+    width = re.compile(r"%[-#0 +]*(\*|\d{7,})|%[-#0 +]*\d*\.(\*|\d{7,})")
+
+    class BoundedSandbox(ImmutableSandboxedEnvironment):
+        code_generator_class = CountingCodeGenerator
+        intercepted_binops = frozenset({"*", "**", "%"})
+
+        def call(__self, __context, __obj, *args, **kwargs):  # noqa: N805 (jinja's signature)
+            _step()
+            return super().call(__context, __obj, *args, **kwargs)
+
+        def call_binop(self, context, operator, left, right):
+            _step()
+            if operator == "*":
+                for seq, n in ((left, right), (right, left)):
+                    if isinstance(seq, (str, list, tuple)) and isinstance(n, int) and len(seq) * n > _SIZE_LIMIT:
+                        raise ChatTemplateError(f"chat template builds a value of {len(seq) * n} items with '*' "
+                                                f"(more than {_SIZE_LIMIT})")
+            elif operator == "**" and isinstance(left, int) and isinstance(right, int) and abs(right) > 1000:
+                raise ChatTemplateError(f"chat template raises to the power {right} (more than 1000)")
+            elif operator == "%" and isinstance(left, str) and width.search(left):
+                raise ChatTemplateError("chat template formats with '%' to a width or precision that is '*' "
+                                        "or a million or more")
+            return super().call_binop(context, operator, left, right)
+
+    def counted_filter(name, f):
+        skip = 1 if getattr(f, "jinja_pass_arg", None) is None else 2  # the value, after a context Jinja passes
+
+        @functools.wraps(f)  # keeps jinja_pass_arg, so Jinja still passes the context / environment
+        def run(*args, **kwargs):
+            _step()
+            for a in list(args[skip:]) + list(kwargs.values()):
+                if isinstance(a, int) and not isinstance(a, bool) and abs(a) > _SIZE_LIMIT:
+                    raise ChatTemplateError(f"chat template passes {a} to the filter {name!r} "
+                                            f"(more than {_SIZE_LIMIT})")
+            return f(*args, **kwargs)
+        return run
+
+    def bounded_range(*args):
+        r = range(*args)
+        if len(r) > MAX_RANGE:  # the sandbox's own limit, an OverflowError there
+            raise ChatTemplateError(f"chat template loops over range{args} ({len(r)} items, more than {MAX_RANGE})")
+        return r
+
+    def raise_exception(message):
+        raise jinja2.exceptions.TemplateError(message)
+
+    def tojson(x, ensure_ascii=False, indent=None, separators=None, sort_keys=False):
+        return json.dumps(x, ensure_ascii=ensure_ascii, indent=indent, separators=separators, sort_keys=sort_keys)
+
+    env = BoundedSandbox(trim_blocks=True, lstrip_blocks=True, extensions=[GenerationTag, loopcontrols])
+    env.filters["tojson"] = tojson
+    env.filters = {name: counted_filter(name, f) for name, f in env.filters.items()}
+    env.filters[_STEP_FILTER] = _Counted
+    env.globals["range"] = bounded_range
+    env.globals["raise_exception"] = raise_exception
+    env.globals["strftime_now"] = lambda fmt: datetime.now().strftime(fmt)
+    return env
+
+
+@functools.lru_cache(maxsize=16)
+def _compiled(template: str):
+    return _environment().from_string(template)
+
+
+def render_bounded(template: str, messages: list[dict], *, add_generation_prompt: bool = False,
+                   **variables) -> str:
+    """``template`` rendered for ``messages`` as transformers' ``apply_chat_template(...,
+    tokenize=False)`` renders it, in at most ``RENDER_STEP_LIMIT`` steps; raises ChatTemplateError
+    past the limit (or for a huge value or output), Jinja's errors for a template that does not
+    compile or raises."""
+    token = _STEPS.set([RENDER_STEP_LIMIT])
+    try:
+        out = _compiled(template).render(messages=messages, tools=None, documents=None,
+                                         add_generation_prompt=add_generation_prompt, **variables)
+    finally:
+        _STEPS.reset(token)
+    if len(out) > _SIZE_LIMIT:
+        raise ChatTemplateError(f"chat template renders {len(out)} characters for a probe chat (more than "
+                                f"{_SIZE_LIMIT})")
+    return out
+
+
+# ---- recognition ----------------------------------------------------------------------------------
+def _probe_chats() -> list[list[dict]]:
+    """The probe conversations, each ending with an assistant answer: rendered as the project
+    renders an example (the chat without the answer plus the generation prompt, and the whole chat)."""
+    def chat(system, user, answer):
+        return [{"role": "system", "content": system}, {"role": "user", "content": user},
+                {"role": "assistant", "content": answer}]
+
+    system = "\n**Autonomous Driving Planner**\nRole: plan a safe 3-second route of 6 waypoints.\n"
+    user = ("\nPerception and Prediction:\n - car at (-14.26,8.85), moving to (-14.22,8.84).\n"
+            "Ego-States:\n - Velocity (vx,vy): (-0.01,0.92)\n - Heading Speed: (0.95)\n"
+            "Historical Trajectory (last 2 seconds): [(-0.07,-6.43), (-0.02,-2.32)]\nMission Goal: FORWARD\n")
+    answer = ("Thoughts:\n - Notable Objects from Perception: None\nMeta Action: MOVE FORWARD WITH A CONSTANT "
+              "SPEED\nTrajectory:\n[(0.01,0.74), (0.03,1.58), (0.04,2.50), (0.06,3.54), (0.08,4.91), (0.10,6.31)]")
+    odd = "tab\\t\t {{ x }} {% raw %} %} '\"\\\\ é ü 中文 🚗 \r\n trailing  \n\n"
+    return [
+        chat("S", "U", "A"),
+        chat(system, user, answer),
+        chat(system, user * 40, answer * 4),  # a long prompt (~9,000 characters) and answer
+        chat(odd, odd + "<|im_start|>user\n", "A " + odd),
+        [{"role": "user", "content": user}, {"role": "assistant", "content": answer}],  # no system turn
+        [{"role": "system", "content": system}, {"role": "user", "content": "U1"},
+         {"role": "assistant", "content": "A1"}, {"role": "user", "content": "U2"},
+         {"role": "assistant", "content": "A2"}],  # multi-turn
+    ]
+
+
+_PROBES = _probe_chats()
+
+
+def _renderings(render) -> list[str]:
+    """``render(messages, add_generation_prompt)`` for every probe, both ways."""
+    out = []
+    for chat in _PROBES:
+        out.append(render(chat[:-1], True))
+        out.append(render(chat, False))
+    return out
+
+
+@functools.lru_cache(maxsize=None)
+def _expected(kind: str) -> tuple[str, ...]:
+    return tuple(_renderings(lambda m, gen: render_bounded(CHAT_TEMPLATES[kind], m, add_generation_prompt=gen,
+                                                          enable_thinking=False)))
 
 
 def template_kind(tokenizer, template: str | None = None) -> str | None:
-    """``"qwen3_nothink"`` or ``"qwen3"`` when ``template`` (default: the tokenizer's own) renders a
-    system / user / assistant chat as that kind does, else None."""
+    """``"qwen3_nothink"`` or ``"qwen3"`` when ``template`` (default: the tokenizer's own) is that
+    kind's text, or renders every probe chat as that kind does (module docstring), else None.
+    Raises ChatTemplateError for a template that does not finish rendering a probe."""
     template = template if template is not None else getattr(tokenizer, "chat_template", None)
-    if not template:
+    if not template or not isinstance(template, str):
         return None
+    for kind, text in CHAT_TEMPLATES.items():
+        if template == text:
+            return kind
+    tokens = dict(getattr(tokenizer, "special_tokens_map", None) or {})  # what transformers passes too
     try:
-        rendered = (tokenizer.apply_chat_template(_PROBE[:2], chat_template=template, tokenize=False,
-                                                  add_generation_prompt=True, enable_thinking=False),
-                    tokenizer.apply_chat_template(_PROBE, chat_template=template, tokenize=False,
-                                                  enable_thinking=False))
+        bounded = tuple(_renderings(lambda m, gen: render_bounded(template, m, add_generation_prompt=gen,
+                                                                 enable_thinking=False, **tokens)))
+    except ChatTemplateError:
+        raise
     except Exception:  # a template that cannot render a system/user/assistant chat is of no kind
         return None
-    for kind, expected in _EXPECTED.items():
-        if rendered == expected:
-            return kind
-    return None
+    kind = next((k for k in CHAT_TEMPLATES if _expected(k) == bounded), None)
+    if kind is None:
+        return None
+    try:  # the rendering training uses must agree too
+        real = tuple(_renderings(lambda m, gen: tokenizer.apply_chat_template(
+            m, chat_template=template, tokenize=False, add_generation_prompt=gen, enable_thinking=False)))
+    except Exception:
+        return None
+    return kind if real == bounded else None
 
 
 def set_chat_template(tokenizer, name: str):
     """Give ``tokenizer`` the template ``name`` (rule 1) and return it. A tokenizer whose own
-    template is already of that kind keeps it (a real Qwen3 checkpoint's stock template)."""
+    template is already of that kind keeps it (a real Qwen3 checkpoint's stock template); one whose
+    template does not finish rendering is a ChatTemplateError (``template_kind``)."""
     if name not in CHAT_TEMPLATES:
         raise ValueError(f"data.chat_template must be one of {sorted(CHAT_TEMPLATES)}, got {name!r}")
     if template_kind(tokenizer) != name:

@@ -41,8 +41,21 @@ waits are collectives under the process group's timeout (``dist.timeout_minutes`
 
 The old layout (layout 1: one ``trainer_state.pt`` with the full, FQN-keyed optimizer, rank 0's RNG,
 no ``checkpoint.json``) still resumes: every rank loads the full optimizer state (host memory of a
-full AdamW state per rank), and the run's next checkpoints are written in layout 2. Resume files
-admit tensors and plain containers only (``torch.load(weights_only=True)``).
+full AdamW state per rank), and the run's next checkpoints are written in layout 2.
+
+Reading a resume state runs no code from it: ``scheduler.pt``, ``rng_<rank>.pt`` and
+``trainer_state.pt`` load with ``torch.load(weights_only=True)``; the DCP folder loads through
+``distill.safe_dcp`` (``.metadata`` with an allow-list unpickler of DCP's own metadata classes, the
+shards' non-tensor entries with ``weights_only=True``); anything else is refused naming the file and
+the global. On resume (``load_resume_state`` with the run's ``total``) every field of
+``checkpoint.json`` must agree with the state next to it before anything is restored: the step with
+the LR schedule's ``last_epoch`` / ``_step_count`` and with AdamW's per-parameter ``step``, the epoch
+with step / the steps per epoch of the checkpoint's own config and data, the world size with the
+``rng_<rank>.pt`` and shard files, the dtype with model.safetensors' headers, and the step must not
+be past the run's total. A missing, truncated or corrupt file is an error naming it (and the other
+checkpoints that hold it as a hard link). ``latest_checkpoint`` passes over a newer checkpoint whose
+resume state is absent or damaged (``checkpoint_defect``) and reports each; a malformed
+``checkpoint.json`` and a refused ``.metadata`` are errors, never passed over.
 """
 from __future__ import annotations
 
@@ -51,6 +64,7 @@ import json
 import os
 import pickle
 import random
+import re
 import shutil
 import tempfile
 import warnings
@@ -62,7 +76,8 @@ from distill.config import RunConfig, from_dict, to_dict
 from planning_eval.files import atomic_write_text, disk_full, umask_mode
 
 __all__ = ["save_checkpoint", "save_training_checkpoint", "load_resume_state", "read_checkpoint_info",
-           "resumable", "export_dtype", "with_stop_ids", "generation_config", "read_generation_config",
+           "resumable", "checkpoint_defect", "export_dtype", "with_stop_ids", "generation_config",
+           "read_generation_config",
            "write_run_config", "atomic_write_text", "load_trainer_state", "load_run_config", "rng_state",
            "set_rng_state", "latest_checkpoint", "STATE_FILE", "INFO_FILE", "RESUME_DIR", "LAYOUT_VERSION",
            "RUN_CONFIG_FILE", "GENERATION_CONFIG_FILE"]
@@ -450,18 +465,150 @@ def read_checkpoint_info(path: str | os.PathLike) -> dict | None:
     return info
 
 
-def resumable(path: str | os.PathLike) -> bool:
-    """Whether ``path`` is a checkpoint with a resume state (layout 2, or the old ``trainer_state.pt``)."""
+def _safetensors_dtypes(path: str) -> set[str] | None:
+    """The dtypes (``checkpoint.json``'s names) of a model directory's safetensors, read from the
+    files' headers only; None when it has none or a header is unreadable (its load names that)."""
+    names = {"F32": "float32", "BF16": "bfloat16", "F16": "float16", "F64": "float64"}
+    index = os.path.join(path, "model.safetensors.index.json")
+    try:
+        if os.path.isfile(index):
+            with open(index) as f:
+                files = sorted(set(json.load(f)["weight_map"].values()))
+        else:
+            files = ["model.safetensors"]
+        found = set()
+        for name in files:
+            with open(os.path.join(path, name), "rb") as f:
+                header = json.loads(f.read(int.from_bytes(f.read(8), "little")))
+            found |= {names.get(v["dtype"], v["dtype"]) for k, v in header.items() if k != "__metadata__"}
+        return found
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return None
+
+
+def checkpoint_defect(path: str | os.PathLike) -> str | None:
+    """Why the checkpoint ``path`` cannot resume, or None when it can: no resume state
+    (``checkpoint.save_state=false``, a model directory), or a damaged one (a missing or truncated
+    file, an unreadable ``.metadata``). Cheap: the files' presence and sizes and the ``.metadata``
+    (allow-list unpickler), not the shards' contents. Raises for what is never passed over: a
+    malformed ``checkpoint.json`` or one of another layout (``read_checkpoint_info``), and a
+    ``.metadata`` refused for what it would run (``safe_dcp.ResumeStateRefused``)."""
+    from distill import safe_dcp
+
     path = os.fspath(path)
     info = read_checkpoint_info(path)
-    if info is not None:
-        return info["resume"] is not None and os.path.isfile(os.path.join(path, info["resume"], _DCP_DIR,
-                                                                          ".metadata"))
-    return os.path.isfile(os.path.join(path, STATE_FILE))
+    if info is None:
+        if os.path.isfile(os.path.join(path, STATE_FILE)):
+            return None
+        return f"no resume state: neither {INFO_FILE} nor {STATE_FILE} (a model directory, not a training checkpoint)"
+    if info["resume"] is None:
+        return "no resume state: written with checkpoint.save_state=false"
+    if info["resume"] != RESUME_DIR:
+        return f"{os.path.join(path, INFO_FILE)}: resume is {info['resume']!r}, this project writes {RESUME_DIR!r}"
+    folder = os.path.join(path, RESUME_DIR)
+    dcp_dir = os.path.join(folder, _DCP_DIR)
+    try:
+        md = safe_dcp.read_metadata(dcp_dir, path)
+    except safe_dcp.ResumeStateRefused:
+        raise
+    except safe_dcp.ResumeStateError as e:
+        return str(e)
+    damage = safe_dcp.shard_damage(dcp_dir, md, path)
+    if damage:
+        return damage
+    for name in (_SCHEDULER_FILE, "rng_0.pt"):
+        if not os.path.isfile(os.path.join(folder, name)):
+            return f"{os.path.join(folder, name)} is missing"
+    return None
+
+
+def resumable(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is a checkpoint with an intact resume state (layout 2, or the old
+    ``trainer_state.pt``): ``checkpoint_defect`` finds nothing."""
+    return checkpoint_defect(path) is None
+
+
+def _refuse(fn: str, what: str, recorded, found, where: str, path: str) -> ValueError:
+    from distill import safe_dcp
+
+    return ValueError(f"--resume {path}: refused: {fn} says {what} {recorded!r}, but {where} has {found!r}; "
+                      f"{INFO_FILE} does not describe the state next to it (edited, or files of two checkpoints "
+                      f"mixed){safe_dcp.hard_link_note(fn, path)}")
+
+
+def _check_sched_step(path: str, step: int, sched_state: dict, sched_fn: str, fn: str) -> None:
+    """``step`` (what ``fn`` records) against the LR schedule's own step count in ``sched_fn``."""
+    if sched_state.get("last_epoch") != step:
+        raise _refuse(fn, "step", step, sched_state.get("last_epoch"), f"{sched_fn} (the LR schedule's last_epoch)",
+                      path)
+    if sched_state.get("_step_count") not in (None, step + 1):
+        raise _refuse(fn, "step", step, sched_state["_step_count"] - 1,
+                      f"{sched_fn} (the LR schedule's _step_count - 1)", path)
+
+
+def _check_optim_step(path: str, step: int, optim_state, where: str, fn: str) -> None:
+    """``step`` (what ``fn`` records) against AdamW's per-parameter ``step`` in ``optim_state``."""
+    per_param = optim_state.get("state", {}) if isinstance(optim_state, dict) else {}
+    for name, s in per_param.items():
+        value = s.get("step") if isinstance(s, dict) else None
+        if value is None:
+            continue
+        value = float(value.item() if isinstance(value, torch.Tensor) else value)
+        if value != step:
+            raise _refuse(fn, "step", step, int(value) if value.is_integer() else value,
+                          f"{where} (AdamW's step of {name})", path)
+
+
+def _check_info(path: str, info: dict, folder: str, total: int | None) -> None:
+    """The fields of a layout-2 ``checkpoint.json`` that the files next to it can confirm, before
+    any of the state is loaded: step <= the run's ``total``, epoch = step / the steps per epoch of
+    the checkpoint's own config and data, the world size = its RNG files and shard files, dtype =
+    model.safetensors'. ValueError naming the field, the files and both values."""
+    from distill import safe_dcp
+
+    fn = os.path.join(path, INFO_FILE)
+    step = info["step"]
+    if total is not None and step > total:
+        raise ValueError(f"--resume {path}: refused: {fn} says step {step}, past this run's {total} steps "
+                         "(train.max_steps, or train.epochs x the steps per epoch of the training data): it is not "
+                         "a checkpoint of this run")
+    fp, run_config = info.get("data_fingerprint"), os.path.join(path, RUN_CONFIG_FILE)
+    if "epoch" in info and isinstance(fp, dict) and isinstance(fp.get("examples"), int) and os.path.isfile(run_config):
+        per_epoch = fp["examples"] // load_run_config(path).train.batch_size
+        if per_epoch > 0 and not (isinstance(info["epoch"], (int, float)) and
+                                  abs(info["epoch"] * per_epoch - step) < 1e-6):
+            raise _refuse(fn, "epoch", info["epoch"], step / per_epoch,
+                          f"step {step} / {per_epoch} steps per epoch ({fp['examples']} examples, train.batch_size "
+                          f"of {run_config})", path)
+    world = info.get("world_size")
+    if world is not None:
+        rng = sorted(int(m.group(1)) for m in (re.fullmatch(r"rng_(\d+)\.pt", n) for n in os.listdir(folder)) if m)
+        if rng != list(range(world)):
+            raise _refuse(fn, "world_size", world, len(rng), f"{folder} (rng_<rank>.pt files: ranks {rng})", path)
+        dcp_dir = os.path.join(folder, _DCP_DIR)
+        shard_ranks = sorted({int(m.group(1)) for m in map(safe_dcp.SHARD_NAME.fullmatch, os.listdir(dcp_dir)) if m})
+        if shard_ranks and shard_ranks[-1] >= world:
+            raise _refuse(fn, "world_size", world, shard_ranks[-1] + 1, f"{dcp_dir} (shard files of ranks "
+                          f"{shard_ranks})", path)
+    dtypes = _safetensors_dtypes(path)
+    if info.get("dtype") is not None and dtypes is not None and dtypes != {info["dtype"]}:
+        raise _refuse(fn, "dtype", info["dtype"], ", ".join(sorted(dtypes)), os.path.join(path, "model.safetensors"),
+                      path)
+
+
+def _agree_load(failed: bool, d, path: str, error: BaseException | None) -> None:
+    """Every rank learns whether any rank failed to load ``path`` (a collective); then each raises."""
+    from distill import distributed as dd
+
+    if dd.any_rank(failed, d):
+        if error is not None:
+            raise error
+        raise RuntimeError(f"--resume {path}: loading the resume state failed on another rank (its log has the "
+                           "error)")
 
 
 def load_resume_state(path: str | os.PathLike, *, model: torch.nn.Module, optim: torch.optim.Optimizer, sched, d,
-                      log=print) -> dict:
+                      log=print, total: int | None = None) -> dict:
     """Restore ``model`` (its fp32 master weights), ``optim``, ``sched`` and this rank's RNG from the
     checkpoint ``path`` (collective: every rank calls it). Returns {"step", "data_fingerprint" (None
     if not recorded), "world_size" (None if not recorded), "layout"}.
@@ -469,10 +616,19 @@ def load_resume_state(path: str | os.PathLike, *, model: torch.nn.Module, optim:
     Layout 2: each rank reads its own shards through DCP (resharded when the world size differs)
     and its own RNG file (rank 0's where it has none). Layout 1 (``trainer_state.pt``): the full
     optimizer state on every rank; the weights are those the model was built from (the
-    checkpoint's fp32 safetensors)."""
-    import torch.distributed.checkpoint as dcp
+    checkpoint's fp32 safetensors).
 
+    Nothing runs code: the DCP folder loads through ``distill.safe_dcp`` (an allow-list unpickler for
+    ``.metadata``, ``weights_only`` for its non-tensor entries), every other file with
+    ``torch.load(weights_only=True)``. Damage (a missing, truncated or corrupt file) is an error
+    naming the file, and the other checkpoints that share it as a hard link.
+
+    ``total``: the resuming run's number of steps. Given (the trainer does), ``checkpoint.json`` must
+    agree with the state it describes before anything is restored (``_check_info``), its step with
+    the LR schedule's and AdamW's step counts, and the step must not be past ``total``; otherwise a
+    ValueError names the field, the file and both values. None restores the state as recorded."""
     from distill import distributed as dd
+    from distill import safe_dcp
 
     path = os.fspath(path)
     info = read_checkpoint_info(path)
@@ -480,7 +636,14 @@ def load_resume_state(path: str | os.PathLike, *, model: torch.nn.Module, optim:
         if not os.path.isfile(os.path.join(path, STATE_FILE)):
             raise FileNotFoundError(f"{path} has no resume state: neither {INFO_FILE} nor {STATE_FILE} "
                                     "(a model directory, not a training checkpoint)")
+        fn = os.path.join(path, STATE_FILE)
         state = load_trainer_state(path)
+        if total is not None:
+            if int(state["step"]) > total:
+                raise ValueError(f"--resume {path}: refused: {fn} says step {state['step']}, past this run's {total} "
+                                 "steps: it is not a checkpoint of this run")
+            _check_sched_step(path, int(state["step"]), state["scheduler"], fn, fn)
+            _check_optim_step(path, int(state["step"]), state["optimizer"], fn, fn)
         log(f"resuming {path}: a checkpoint of the old layout (one {STATE_FILE}: the full optimizer state is "
             "loaded on every rank); this run's next checkpoints use the sharded layout")
         dd.load_optim_state_dict(model, optim, state["optimizer"], d)
@@ -488,22 +651,37 @@ def load_resume_state(path: str | os.PathLike, *, model: torch.nn.Module, optim:
         set_rng_state(state["rng"])
         return {"step": int(state["step"]), "data_fingerprint": state.get("data_fingerprint"),
                 "world_size": state.get("world_size"), "layout": 1}
-    if info["resume"] is None:
-        raise FileNotFoundError(f"{path} has no resume state: written with checkpoint.save_state=false")
-    folder = os.path.join(path, info["resume"])
+    folder = os.path.join(path, RESUME_DIR)
     dcp_dir = os.path.join(folder, _DCP_DIR)
-    if not os.path.isfile(os.path.join(dcp_dir, ".metadata")):
-        raise FileNotFoundError(f"{path}: the resume state {dcp_dir} is missing or incomplete (no .metadata)")
+    sched_fn = os.path.join(folder, _SCHEDULER_FILE)
+    error, sched_state = None, None
+    try:  # every check that reads no shard first, agreed by all ranks before the collective load
+        defect = checkpoint_defect(path)
+        if defect is not None:
+            raise FileNotFoundError(f"--resume {path}: {defect}")
+        sched_state = _load_state(sched_fn)["scheduler"]
+        if total is not None:
+            _check_info(path, info, folder, total)
+            _check_sched_step(path, info["step"], sched_state, sched_fn, os.path.join(path, INFO_FILE))
+    except (ValueError, KeyError, OSError) as e:
+        error = e if not isinstance(e, KeyError) else ValueError(f"{sched_fn} lacks the field {e}")
+    _agree_load(error is not None, d, path, error)
     state = dd.resume_state_dict(model, optim)
     try:
         with _single_process_quiet():
-            dcp.load(state, checkpoint_id=dcp_dir, no_dist=not d.enabled)
+            safe_dcp.load(state, dcp_dir, no_dist=not d.enabled, checkpoint=path)
+        if total is not None:
+            _check_optim_step(path, info["step"], state["optim"], f"{dcp_dir} (rank {d.rank}'s shards)",
+                              os.path.join(path, INFO_FILE))
+    except ValueError as e:  # safe_dcp.ResumeStateError (the file named), a refusal of _check_optim_step
+        error = e
     except Exception as e:
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise ValueError(f"{dcp_dir} is not a readable resume state of this model and optimizer (truncated, "
-                         f"corrupt or another model?): {type(e).__name__}: {first}") from None
+        error = ValueError(f"{dcp_dir} is not a readable resume state of this model and optimizer (truncated, "
+                           f"corrupt or another model?): {type(e).__name__}: {first}")
+    _agree_load(error is not None, d, path, error)
     dd.load_resume_state_dict(model, optim, state)
-    sched.load_state_dict(_load_state(os.path.join(folder, _SCHEDULER_FILE))["scheduler"])
+    sched.load_state_dict(sched_state)
     saved_world = info.get("world_size")
     if isinstance(saved_world, int) and saved_world < d.world_size:
         log(f"{path} was written on {saved_world} rank(s): ranks {saved_world}-{d.world_size - 1} start from rank "
@@ -514,20 +692,31 @@ def load_resume_state(path: str | os.PathLike, *, model: torch.nn.Module, optim:
             "world_size": info.get("world_size"), "layout": info["layout"]}
 
 
-def latest_checkpoint(run_dir: str | os.PathLike) -> str | None:
-    """The resumable checkpoint of ``run_dir`` with the highest step, or None. The step is read from
-    each ``checkpoint.json``; a checkpoint of the old layout has none, and its ``trainer_state.pt``
-    is loaded for it."""
-    best, best_step = None, -1
+def latest_checkpoint(run_dir: str | os.PathLike, passed_over: list | None = None) -> str | None:
+    """The resumable checkpoint of ``run_dir`` with the highest step (``epoch_<k>`` before
+    ``step_<n>`` of the same step), or None. The step is read from each ``checkpoint.json``; a
+    checkpoint of the old layout has none, and its ``trainer_state.pt`` is loaded for it.
+
+    A newer checkpoint whose resume state is damaged or absent (``checkpoint_defect``) is passed
+    over for the next older one; ``passed_over`` (a list) receives (path, step, why) for each. A
+    malformed ``checkpoint.json`` and a refused ``.metadata`` are raised, never passed over."""
     run_dir = os.fspath(run_dir)
     if not os.path.isdir(run_dir):
         return None
+    found = []
     for name in sorted(os.listdir(run_dir)):
         p = os.path.join(run_dir, name)
-        if not ((name.startswith("epoch_") or name.startswith("step_")) and os.path.isdir(p)) or not resumable(p):
+        if not ((name.startswith("epoch_") or name.startswith("step_")) and os.path.isdir(p)):
             continue
         info = read_checkpoint_info(p)
-        step = info["step"] if info is not None else int(_load_state(os.path.join(p, STATE_FILE))["step"])
-        if step > best_step:
-            best, best_step = p, step
-    return best
+        if info is not None:
+            found.append((info["step"], name, p))
+        elif os.path.isfile(os.path.join(p, STATE_FILE)):
+            found.append((int(_load_state(os.path.join(p, STATE_FILE))["step"]), name, p))
+    for step, _name, p in sorted(found, key=lambda t: (-t[0], t[1])):
+        why = checkpoint_defect(p)
+        if why is None:
+            return p
+        if passed_over is not None:
+            passed_over.append((p, step, why))
+    return None

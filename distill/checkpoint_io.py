@@ -79,10 +79,22 @@ def load_hf_checkpoint(path: str | os.PathLike):
     return config, state
 
 
+def _deciding_fields(names: list[str]) -> list[str]:
+    """The config.json fields that decide whether the tensors ``names`` exist."""
+    fields = []
+    if any(n.endswith("_proj.bias") and ".self_attn." in n for n in names):
+        fields.append("attention_bias")
+    if "lm_head.weight" in names:
+        fields.append("tie_word_embeddings")
+    return fields
+
+
 def check_state_dict(state: dict[str, torch.Tensor], expected: dict[str, torch.Size], *, tied: bool,
-                     source: str) -> None:
-    """Raise ValueError naming missing / unexpected tensors and shape mismatches (HF names).
-    A tied model silently drops a redundant ``lm_head.weight`` (as transformers does)."""
+                     source: str, config_file: str | None = None) -> None:
+    """Raise ValueError naming missing / unexpected tensors and shape mismatches (HF names), and
+    the fields of ``config_file`` that decide them (a field missing there takes transformers'
+    default, which may not be what the weights were saved with). A tied model silently drops a
+    redundant ``lm_head.weight`` (as transformers does)."""
     if tied:
         state.pop("lm_head.weight", None)
     missing = sorted(hf_name(k) for k in expected if k not in state)
@@ -93,11 +105,14 @@ def check_state_dict(state: dict[str, torch.Tensor], expected: dict[str, torch.S
             parts.append(f"missing tensors {missing[:8]}{' ...' if len(missing) > 8 else ''}")
         if unexpected:
             parts.append(f"unexpected tensors {unexpected[:8]}{' ...' if len(unexpected) > 8 else ''}")
-        raise ValueError(f"checkpoint {source}: " + "; ".join(parts))
+        fields = _deciding_fields(missing + unexpected)
+        hint = f" (decided by {config_file} field(s) {fields})" if config_file and fields else ""
+        raise ValueError(f"checkpoint {source}: " + "; ".join(parts) + hint)
     for k, shape in expected.items():
         if tuple(state[k].shape) != tuple(shape):
+            hint = f" (from the shape fields of {config_file})" if config_file else ""
             raise ValueError(f"checkpoint {source}: tensor {hf_name(k)!r} has shape {tuple(state[k].shape)}, "
-                             f"expected {tuple(shape)}")
+                             f"expected {tuple(shape)}{hint}")
 
 
 def _atomic_write(path: str, write) -> None:

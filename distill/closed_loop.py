@@ -20,32 +20,74 @@ from pathlib import Path
 import torch
 
 from planning_eval import closed_loop as sim
-from planning_eval.files import atomic_write_text
+from planning_eval.files import atomic_write_text, writable_directory
 from planning_eval.synthetic import generate_episodes
 
-__all__ = ["ModelPlanner", "closed_loop"]
+__all__ = ["ModelPlanner", "closed_loop", "EPISODE_BYTES", "check_episode_memory"]
+
+# Host memory one synthetic 8 s episode costs the closed loop, with a margin: the marginal peak RSS
+# of ``eval.py closed-loop --baseline constant_velocity`` was ~0.75 MB per episode (8 vs 64 episodes);
+# a longer ``duration`` scales it.
+EPISODE_BYTES = 2 * 1024 ** 2
+
+
+def _available_memory() -> int | None:
+    """MemAvailable of /proc/meminfo in bytes (None where there is none)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        return None
+    return None
+
+
+def check_episode_memory(episodes: int, duration: float, available: int | None = None) -> None:
+    """Refuse an ``--episodes`` whose estimated memory (``EPISODE_BYTES`` per 8 s episode) exceeds
+    the available host memory, before any episode is generated."""
+    available = _available_memory() if available is None else available
+    need = episodes * EPISODE_BYTES * max(duration, 8.0) / 8.0
+    if available is not None and need > available:
+        raise MemoryError(f"--episodes {episodes} of {duration:g} s need about {need / 1024 ** 3:.1f} GiB of host "
+                          f"memory (~{EPISODE_BYTES * max(duration, 8.0) / 8.0 / 1024 ** 2:.0f} MiB each), more than "
+                          f"the {available / 1024 ** 3:.1f} GiB available; run fewer episodes per call")
 
 
 class ModelPlanner:
     """messages -> greedy answers of a checkpoint (a ``planning_eval.closed_loop`` planner)."""
 
-    def __init__(self, checkpoint, *, max_new_tokens: int = 512, batch_size: int = 16, device: str | None = None):
+    def __init__(self, checkpoint, *, max_new_tokens: int = 512, batch_size: int = 16, device: str | None = None,
+                 first_messages: list[list[dict]] | None = None):
+        """``first_messages``: the first tick's messages, checked against the model's positions before
+        the weights load (every tick's prompts are checked again before they are decoded)."""
+        from distill.evaluate import check_context_length
         from distill.model import CausalLM
+        from distill.qwen3_config import Qwen3Config
         from distill.tokenizer import load_tokenizer
 
+        if max_new_tokens < 1 or batch_size < 1:
+            raise ValueError(f"max_new_tokens and batch_size must be >= 1, got {max_new_tokens}, {batch_size}")
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         dtype = torch.bfloat16 if self.device.type == "cuda" else torch.float32
         self.tokenizer = load_tokenizer(checkpoint)
-        self.model = CausalLM.from_pretrained(checkpoint, dtype=dtype, device=self.device).eval()
         self.max_new_tokens, self.batch_size = max_new_tokens, batch_size
-        if max_new_tokens < 1 or batch_size < 1:
-            raise ValueError(f"max_new_tokens and batch_size must be >= 1, got {max_new_tokens}, {batch_size}")
+        if first_messages:
+            lengths = [len(x) for x in self.tokenizer(self._prompts(first_messages), add_special_tokens=False)[
+                "input_ids"]]
+            check_context_length(lengths, max_new_tokens, Qwen3Config.from_json(checkpoint).max_position_embeddings,
+                                 str(Path(checkpoint) / "config.json"),
+                                 names=[f"episode {e}'s first prompt" for e in range(len(lengths))])
+        self.model = CausalLM.from_pretrained(checkpoint, dtype=dtype, device=self.device).eval()
+
+    def _prompts(self, messages: list[list[dict]]) -> list[str]:
+        return [self.tokenizer.apply_chat_template(m, tokenize=False, add_generation_prompt=True,
+                                                   enable_thinking=False) for m in messages]
 
     def __call__(self, messages: list[list[dict]]) -> list[str]:
         from distill.evaluate import generate_answers
 
-        prompts = [self.tokenizer.apply_chat_template(m, tokenize=False, add_generation_prompt=True,
-                                                      enable_thinking=False) for m in messages]
+        prompts = self._prompts(messages)
         with torch.inference_mode():
             return generate_answers(self.model, self.tokenizer, prompts, max_new_tokens=self.max_new_tokens,
                                     batch_size=self.batch_size, progress=False)
@@ -62,15 +104,18 @@ def closed_loop(*, out, checkpoint=None, baseline=None, episodes: int = 32, seed
         raise ValueError(f"episodes (--episodes) must be >= 1, got {episodes}")
     if baseline is not None and baseline not in sim.PLANNERS:
         raise ValueError(f"unknown baseline {baseline!r} (known: {sorted(sim.PLANNERS)})")
-    planner = sim.PLANNERS[baseline]() if baseline else ModelPlanner(
-        checkpoint, max_new_tokens=max_new_tokens, batch_size=batch_size, device=device)
+    out = writable_directory(out, "--out")  # before the simulation: its results are never lost at the write
+    check_episode_memory(episodes, duration)
     eps = generate_episodes(episodes, seed, duration=duration)
+    first = [sim.prompt_messages(sim.frame_record(ep, ep.ego_xy, ep.ego_yaw, ep.ego_speed, ep.i0)[0]) for ep in eps]
+    planner = sim.PLANNERS[baseline]() if baseline else ModelPlanner(
+        checkpoint, max_new_tokens=max_new_tokens, batch_size=batch_size, device=device,
+        first_messages=first)
     run = sim.run_closed_loop(planner, eps, replan_every=replan_every)
     result = sim.evaluate(run)
     result["planner"] = {"checkpoint": None if checkpoint is None else str(checkpoint), "baseline": baseline}
     result["episodes_source"] = {"generator": "planning_eval.synthetic.generate_episodes", "num": episodes,
                                  "seed": seed, "duration_s": duration}
-    out = Path(out)
     atomic_write_text(out / "closed_loop.json", json.dumps(result, indent=1, allow_nan=False) + "\n")
     name = Path(checkpoint).name if checkpoint else baseline
     from planning_eval.figures import plot_closed_loop

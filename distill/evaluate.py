@@ -40,7 +40,22 @@ from planning_eval import layout
 from planning_eval.loaders import write_json, write_jsonl, write_pickle
 from planning_eval.metrics import format_table, score
 
-__all__ = ["gt_dir_for", "generate_answers", "evaluate_checkpoint", "main"]
+__all__ = ["gt_dir_for", "generate_answers", "evaluate_checkpoint", "main", "check_context_length"]
+
+
+def check_context_length(prompt_lengths: list[int], max_new_tokens: int, max_positions: int, where: str,
+                         names=None) -> None:
+    """Refuse prompts that, with ``max_new_tokens`` new tokens, would run past ``max_positions``
+    (the model's ``max_position_embeddings``, read from ``where``); the error names the longest
+    prompt (``names[i]`` when given, else its index)."""
+    if not prompt_lengths:
+        return
+    i = max(range(len(prompt_lengths)), key=prompt_lengths.__getitem__)
+    if prompt_lengths[i] + max_new_tokens > max_positions:
+        name = names[i] if names is not None else f"prompt {i}"
+        raise ValueError(f"{name} has {prompt_lengths[i]} tokens: with max_new_tokens={max_new_tokens} (--max-new-"
+                         f"tokens) it needs {prompt_lengths[i] + max_new_tokens} positions, more than the model's "
+                         f"max_position_embeddings={max_positions} ({where}); lower --max-new-tokens")
 
 
 def gt_dir_for(data_dir: str | os.PathLike, split: str) -> Path:
@@ -57,6 +72,9 @@ def generate_answers(model, tokenizer, prompts: list[str], *, max_new_tokens: in
     from tqdm.auto import tqdm
 
     ids = tokenizer(prompts, add_special_tokens=False)["input_ids"]
+    limit = getattr(getattr(model, "config", None), "max_position_embeddings", None)
+    if limit is not None:
+        check_context_length([len(x) for x in ids], max_new_tokens, limit, "its config")
     order = sorted(range(len(ids)), key=lambda i: len(ids[i]))
     eos, pad = eos_token_ids(tokenizer), pad_token_id(tokenizer)
     cuda_graph = rollout.resolve_cuda_graph(cuda_graph, next(model.parameters()).device)
@@ -82,10 +100,14 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, data_dir: str | os.PathLi
     """Generate, parse and score one checkpoint on ``DATA/<split>.json``; returns the metrics dict
     (with ``"checkpoint"``, ``"split"`` and ``"generate_seconds"`` added). ``cuda_graph``: None =
     CUDA graphs on when ``device`` is CUDA (``generate_answers``)."""
-    data_dir, out_dir = Path(data_dir), Path(out_dir)
+    from distill.qwen3_config import Qwen3Config
+    from planning_eval.files import writable_directory
+
+    data_dir = Path(data_dir)
     for name, value in (("limit", limit), ("batch_size", batch_size), ("max_new_tokens", max_new_tokens)):
         if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
             raise ValueError(f"{name} (--{name.replace('_', '-')}) must be an integer >= 1, got {value!r}")
+    out_dir = writable_directory(out_dir, "--out")  # before any work: nothing computed is lost at the write
     messages = layout.split_file(data_dir, split)
     records = planning_eval.load_messages(messages)
     if limit is not None:
@@ -99,8 +121,12 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, data_dir: str | os.PathLi
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
     tokenizer = load_tokenizer(checkpoint)
-    model = CausalLM.from_pretrained(checkpoint, dtype=dtype, device=device).eval()
     prompts = [render(tokenizer, r["messages"])[0] for r in records]
+    lengths = [len(x) for x in tokenizer(prompts, add_special_tokens=False)["input_ids"]]
+    check_context_length(lengths, max_new_tokens, Qwen3Config.from_json(checkpoint).max_position_embeddings,
+                         os.path.join(checkpoint, "config.json"),
+                         names=[f"{messages}: frame {r['token']}" for r in records])  # before the model loads
+    model = CausalLM.from_pretrained(checkpoint, dtype=dtype, device=device).eval()
 
     t0 = time.perf_counter()
     answers = generate_answers(model, tokenizer, prompts, max_new_tokens=max_new_tokens,
@@ -117,7 +143,6 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, data_dir: str | os.PathLi
         m.update(checkpoint=str(checkpoint), split=split, generate_seconds=seconds)
     metrics_lenient["parser"] = "lenient"
 
-    out_dir.mkdir(parents=True, exist_ok=True)
     write_jsonl(out_dir / "answers.jsonl",
                 [{"token": t, "prompt": p, "answer": a, "parsed": strict[t] is not None}
                  for t, p, a in zip(tokens, prompts, answers)])

@@ -289,12 +289,16 @@ class CausalLM(nn.Module):
     def from_pretrained(cls, path: str | os.PathLike, dtype: torch.dtype = torch.float32,
                         device: torch.device | str | None = None) -> "CausalLM":
         """Load an HF Qwen3 directory (config.json + model.safetensors or sharded safetensors with
-        model.safetensors.index.json) without instantiating transformers classes."""
+        model.safetensors.index.json) without instantiating transformers classes, so no code in the
+        folder runs (an ``auto_map`` in config.json is refused). config.json is read as transformers'
+        Qwen3Config reads it (``distill.qwen3_config``); tensors that do not fit it are refused naming
+        the config fields that decide them."""
         config, state = load_hf_checkpoint(path)
         with torch.device("meta"):
             model = cls(config)
         expected = {k: v.shape for k, v in model.state_dict().items()}
-        check_state_dict(state, expected, tied=config.tie_word_embeddings, source=os.fspath(path))
+        check_state_dict(state, expected, tied=config.tie_word_embeddings, source=os.fspath(path),
+                         config_file=os.path.join(os.fspath(path), "config.json"))
         device = torch.device(device) if device is not None else torch.device("cpu")
         state = {k: state[k].to(device=device, dtype=dtype) for k in expected}
         model.load_state_dict(state, strict=True, assign=True)

@@ -666,12 +666,31 @@ def run_pipeline(recipe: Recipe, out: str | os.PathLike, *, log=print, stop_afte
         raise ValueError(f"stop_after must be one of {STAGES}, got {stop_after!r}")
     if workers < 1:
         raise ValueError(f"workers (--workers) must be >= 1, got {workers}")
+    from planning_eval.files import DirectoryLock
+
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    _write_json(out / "stages" / "recipe.json", dataclasses.asdict(recipe))  # what a worker (--only) runs
+    with DirectoryLock(out, "the pipeline folder"):  # one pipeline per folder; its workers run under this one
+        return _run_pipeline_locked(recipe, out, log, stop_after, workers, threads)
+
+
+def _check_folder_reuse(out: Path, recipe: Recipe, nodes: list[Node]) -> None:
+    """Every finished stage among ``nodes`` agrees with ``recipe`` (``_check_reuse``), checked before
+    anything is written: a folder of another recipe is refused with nothing in it changed."""
+    for node in nodes:
+        marker = out / "stages" / f"{node.name}.json"
+        if marker.is_file():
+            with open(marker) as f:
+                _check_reuse(marker, json.load(f), recipe, node.name)
+
+
+def _run_pipeline_locked(recipe: Recipe, out: Path, log, stop_after: str | None, workers: int,
+                         threads: int | None) -> dict:
     t0 = time.perf_counter()
     nodes = stage_graph(recipe, out, log)
     chosen = _select(nodes, None if stop_after == "report" else stop_after)
+    _check_folder_reuse(out, recipe, chosen)  # the stages this call runs or reuses; the others it leaves alone
+    _write_json(out / "stages" / "recipe.json", dataclasses.asdict(recipe))  # what a worker (--only) runs
     if workers == 1:
         results = {}
         for node in chosen:

@@ -14,6 +14,15 @@ Rules (``distill.trainer.train`` applies them on rank 0 before anything is writt
   4. The training data's fingerprint (file, size, SHA-256, example count) is stored in each
      checkpoint's ``checkpoint.json`` (``trainer_state.pt`` in the old layout); resuming on data that
      changed is refused unless ``--allow-data-change``.
+  5. One process owns a run directory: rank 0 takes ``RUN/.lock`` (``planning_eval.files.DirectoryLock``)
+     before anything in it is removed or written and holds it for the run; a second run on the same
+     ``--out`` is refused with "in use by pid N" (its leftovers-removal would otherwise delete the
+     first run's checkpoint in flight).
+  6. ``--out`` is never a checkpoint or model directory (``run_config.json`` there would be replaced
+     and the checkpoint could no longer resume), and a checkpoint resumes into its own run
+     (``--resume RA/step_4 --out RA``) or into a directory that holds no run, which then starts as a
+     branch of it (the metrics up to the step are carried over); into another run's directory it is
+     refused (``check_out_dir``).
 """
 from __future__ import annotations
 
@@ -24,10 +33,70 @@ import re
 import shutil
 
 __all__ = ["existing_run", "prepare_run_dir", "remove_stale_temporaries", "kept_metrics_lines",
-           "data_fingerprint", "check_data_fingerprint"]
+           "data_fingerprint", "check_data_fingerprint", "check_out_dir", "lock_run_dir", "metrics_source"]
 
 _CHECKPOINT = re.compile(r"^(epoch|step)_\d+$")
 _TEMPORARY = re.compile(r"^\..+\.(tmp|old)-[^/]*$|^\..+\.tmp$")
+# what makes a directory a checkpoint or a model directory (never a run's --out)
+_MODEL_DIR_FILES = ("checkpoint.json", "trainer_state.pt", "model.safetensors", "model.safetensors.index.json",
+                    "pytorch_model.bin")
+
+
+def _model_dir_marker(path: str) -> str | None:
+    return next((n for n in _MODEL_DIR_FILES if os.path.isfile(os.path.join(path, n))), None)
+
+
+def _same(a: str, b: str) -> bool:
+    return os.path.realpath(a) == os.path.realpath(b)
+
+
+def check_out_dir(out: str, checkpoint: str | None = None) -> None:
+    """Rule 6, read-only (before anything is created in ``out``): ``out`` and the folders above it
+    are not checkpoint or model directories; with ``checkpoint`` (the one that resumes), ``out`` is
+    that checkpoint's run or holds no run."""
+    probe = os.path.realpath(out)
+    while True:
+        marker = _model_dir_marker(probe) if os.path.isdir(probe) else None
+        if marker is not None:
+            where = "is" if _same(probe, out) else f"lies inside {probe}, which is"
+            raise ValueError(f"--out {out} {where} a checkpoint or model directory (it holds {marker}): a run would "
+                             "replace its run_config.json and files; give the run its own directory (e.g. the "
+                             "checkpoint's parent folder to continue its run)")
+        parent = os.path.dirname(probe)
+        if parent == probe:
+            break
+        probe = parent
+    if checkpoint is None:
+        return
+    home = os.path.dirname(os.path.realpath(checkpoint))
+    if _same(home, out):
+        return
+    found = existing_run(out)
+    if found:
+        shown = ", ".join(found[:6]) + (f" and {len(found) - 6} more" if len(found) > 6 else "")
+        raise ValueError(f"--resume {checkpoint} belongs to the run {home}, but --out {out} holds another run "
+                         f"({shown}): resuming there would mix the two runs' checkpoints and metrics. Pass --out "
+                         f"{home} to continue {os.path.basename(checkpoint)}'s run, or an empty --out to branch "
+                         "from it")
+
+
+def metrics_source(out: str, checkpoint: str | None) -> str:
+    """The ``metrics.jsonl`` whose lines up to the resumed step the run keeps: its own, or, when the
+    run branches from another run's checkpoint into an empty ``out`` (rule 6), that run's."""
+    own = os.path.join(out, "metrics.jsonl")
+    if checkpoint is None:
+        return own
+    home = os.path.dirname(os.path.realpath(checkpoint))
+    return own if _same(home, out) else os.path.join(home, "metrics.jsonl")
+
+
+def lock_run_dir(out: str):
+    """Rule 5: ``out`` (created if missing) locked for this process until it ends or the lock is
+    released; RuntimeError naming the holder's pid when another process has it."""
+    from planning_eval.files import DirectoryLock
+
+    os.makedirs(out, exist_ok=True)
+    return DirectoryLock(out, "the run directory")
 
 
 def existing_run(out: str) -> list[str]:
@@ -80,6 +149,11 @@ def prepare_run_dir(out: str, *, resume: bool, overwrite: bool, log=print) -> No
                               "choose another --out (--overwrite removes that run first)")
     for name in found:
         path = os.path.join(out, name)
+        if os.path.islink(path):  # the link goes, what it points at is another folder's and stays
+            target = os.path.realpath(path)
+            os.remove(path)
+            log(f"--overwrite: removed {path}, a symbolic link to {target} (the target is kept)")
+            continue
         if os.path.isdir(path):
             shutil.rmtree(path)
         else:

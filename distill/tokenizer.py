@@ -24,7 +24,8 @@ import shutil
 import tempfile
 from typing import Iterable
 
-from distill.chat import CHAT_TEMPLATES, set_chat_template
+from distill.chat import CHAT_TEMPLATES, ChatTemplateError, set_chat_template, template_kind
+from distill.qwen3_config import read_config_json, refuse_auto_map
 
 __all__ = ["SPECIAL_TOKENS", "train_tokenizer", "save_tokenizer", "load_tokenizer",
            "model_vocab_size",
@@ -109,19 +110,46 @@ def _template_into_config(tokenizer, path: str) -> None:
 
 
 def load_tokenizer(path: str | os.PathLike):
-    """``AutoTokenizer`` from a model directory; raises ValueError when it has no chat template."""
+    """``AutoTokenizer`` from a model directory; raises ValueError when it has no chat template.
+
+    Before transformers opens the folder, its config.json (when there is one) must be a Qwen3 one
+    and neither it nor tokenizer_config.json may carry an ``auto_map`` (``distill.qwen3_config.
+    refuse_auto_map``), and transformers is told ``trust_remote_code=False``, so no code shipped in
+    the folder runs and no prompt asks whether to run it. The chat template must finish rendering
+    the probe chats (``distill.chat.template_kind``; a ValueError naming the folder otherwise)."""
     from transformers import AutoTokenizer
 
     path = os.fspath(path)
     if not os.path.isdir(path):
         raise FileNotFoundError(f"tokenizer directory not found: {path}")
+    _check_tokenizer_dir(path)
     try:
-        tok = AutoTokenizer.from_pretrained(path)
+        tok = AutoTokenizer.from_pretrained(path, trust_remote_code=False)
     except Exception as e:  # transformers raises many types for a dir without tokenizer files
         raise ValueError(f"{path} holds no loadable tokenizer: {e}") from None
     if not getattr(tok, "chat_template", None):
         raise ValueError(f"tokenizer in {path} has no chat template")
+    try:
+        template_kind(tok)
+    except ChatTemplateError as e:
+        raise ValueError(f"tokenizer in {path}: {e}") from None
     return tok
+
+
+def _check_tokenizer_dir(path: str) -> None:
+    """The checks on a folder's JSON files that come before transformers reads any of them."""
+    if os.path.isfile(os.path.join(path, "config.json")):
+        read_config_json(path)  # model_type qwen3, no auto_map
+    config = os.path.join(path, "tokenizer_config.json")
+    if os.path.isfile(config):
+        with open(config) as f:
+            try:
+                d = json.load(f)
+            except json.JSONDecodeError as e:
+                raise ValueError(f"{config} is not valid JSON: {e}") from None
+        if not isinstance(d, dict):
+            raise ValueError(f"{config}: must be a JSON object, got {type(d).__name__}")
+        refuse_auto_map(d, config)
 
 
 def _token_id(tokenizer, token: str) -> int | None:

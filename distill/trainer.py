@@ -68,7 +68,15 @@ from distill.config import RunConfig, config_diff, format_config
 from distill.data import Example, collate, load_examples
 from distill.methods import LossInputs, Method, method
 from distill.model import CausalLM
-from distill.run_dir import check_data_fingerprint, data_fingerprint, kept_metrics_lines, prepare_run_dir
+from distill.run_dir import (
+    check_data_fingerprint,
+    check_out_dir,
+    data_fingerprint,
+    kept_metrics_lines,
+    lock_run_dir,
+    metrics_source,
+    prepare_run_dir,
+)
 from distill.run_setup import build_student, compute_dtype, is_model_preset, load_teacher, resolve_tokenizer
 from distill.tokenizer import eos_token_ids, load_tokenizer, pad_token_id, save_tokenizer
 
@@ -158,6 +166,7 @@ class Run:
     last_saved: str | None
     log: object
     save_dtype: torch.dtype  # of the checkpoints' model.safetensors (checkpoint.dtype)
+    lock: object = None  # rank 0: the run directory's DirectoryLock, held until ``train`` ends (distill.run_dir)
 
 
 def _sync(device) -> float:
@@ -186,18 +195,69 @@ def _inference_copy(model: CausalLM, device, dtype) -> CausalLM:
 
 # ---- setup ---------------------------------------------------------------------------------------
 def _resume_checkpoint(cfg: RunConfig, resume: str | None) -> str | None:
+    """The checkpoint that ``--resume`` names: ``resume`` itself when it is a checkpoint (one whose
+    resume state is damaged is an error naming the damage), else the newest intact checkpoint of
+    the run directory ``resume``; rank 0 logs each newer one passed over and why (distill.checkpoint:
+    ``latest_checkpoint``, ``checkpoint_defect``)."""
+    from distill.checkpoint import checkpoint_defect, read_checkpoint_info
+
     if not resume:
         return None
     if not os.path.isdir(resume):
         raise FileNotFoundError(f"--resume {resume}: no such directory")
-    ckpt = resume if resumable(resume) else latest_checkpoint(resume)
+    ckpt, passed = resume, []
+    if not resumable(resume):
+        info = read_checkpoint_info(resume)
+        if info is not None and info["resume"] is not None:  # a checkpoint with a resume state, damaged
+            raise FileNotFoundError(f"--resume {resume}: this checkpoint cannot resume: {checkpoint_defect(resume)}")
+        ckpt = latest_checkpoint(resume, passed)
     if ckpt is None:
+        why = "".join(f"; passed over {p} (step {step}): {reason}" for p, step, reason in passed)
         raise FileNotFoundError(f"--resume {resume}: neither a checkpoint with a resume state nor a run directory "
-                                "holding one (checkpoints written with checkpoint.save_state=false do not resume)")
+                                "holding one (checkpoints written with checkpoint.save_state=false do not resume)"
+                                + why)
+    if passed and (not torch.distributed.is_initialized() or torch.distributed.get_rank() == 0):
+        for p, step, reason in passed:
+            print(f"--resume {resume}: passed over {p} (step {step}): {reason}", flush=True)
+        print(f"--resume {resume}: resuming {ckpt}, the newest checkpoint that resumes; the run writes "
+              f"{', '.join(os.path.basename(p) for p, _, _ in passed)} anew in place of the passed-over one(s) when "
+              "it reaches their step (move them away first to keep them)", flush=True)
     diff = config_diff(load_run_config(ckpt), cfg)
     if diff:
         raise ValueError(f"--resume {ckpt} was written by another config (fields {diff} differ)")
     return ckpt
+
+
+def _max_positions(source: str) -> tuple[int, str]:
+    """(max_position_embeddings, where it was read) of a model preset or an HF model directory."""
+    from distill.presets import model_preset
+    from distill.qwen3_config import Qwen3Config
+
+    if is_model_preset(source):
+        return model_preset(source).max_position_embeddings, f"model preset {source!r}"
+    return Qwen3Config.from_json(source).max_position_embeddings, os.path.join(source, "config.json")
+
+
+def check_context_length(cfg: RunConfig, student_source: str, m: Method) -> None:
+    """Refuse, before any model loads, a run whose longest row exceeds a model's positions: a
+    prompt of up to ``data.max_prompt_tokens`` (longer ones are refused when the data loads)
+    followed by a dataset answer (``data.max_answer_tokens``) or, when the method samples, a
+    completion of up to ``sampling.max_new_tokens``; the teacher scores the same rows."""
+    longest = cfg.data.max_answer_tokens
+    parts = f"data.max_prompt_tokens={cfg.data.max_prompt_tokens} + data.max_answer_tokens={longest}"
+    if m.on_policy != "never" and cfg.sampling.max_new_tokens > longest:
+        longest = cfg.sampling.max_new_tokens
+        parts = f"data.max_prompt_tokens={cfg.data.max_prompt_tokens} + sampling.max_new_tokens={longest}"
+    need = cfg.data.max_prompt_tokens + longest
+    models = [("student", student_source)] + ([("teacher", cfg.model.teacher)] if m.needs_teacher and
+                                              cfg.model.teacher and os.path.isdir(cfg.model.teacher) else [])
+    for role, source in models:
+        if not (is_model_preset(source) or os.path.isfile(os.path.join(source, "config.json"))):
+            continue  # the model's load names what is missing
+        limit, where = _max_positions(source)
+        if need > limit:
+            raise ValueError(f"a training row may be {need} tokens long ({parts}), more than the {role}'s "
+                             f"max_position_embeddings={limit} ({where}); lower those limits")
 
 
 def _shard(model: CausalLM, d: dd.Dist, **options) -> CausalLM:
@@ -228,8 +288,26 @@ def setup(cfg: RunConfig, *, resume: str | None = None, overwrite: bool = False,
                          "(leave it unset: CUDA graphs are on exactly when the device is CUDA)")
     torch.manual_seed(cfg.seed)
     ckpt = _resume_checkpoint(cfg, resume)
+    check_context_length(cfg, ckpt or cfg.model.student, m)
     log = print if d.is_main else (lambda *_: None)
+    lock = None
+    if d.is_main:  # read-only checks, then the lock, then the first removal or write (distill.run_dir)
+        check_out_dir(cfg.out)
+        lock = lock_run_dir(cfg.out)
+    try:
+        return _setup_locked(cfg, d, m, dtype, ckpt, log, lock, overwrite=overwrite,
+                             allow_data_change=allow_data_change)
+    except BaseException:
+        if lock is not None:
+            lock.release()
+        raise
+
+
+def _setup_locked(cfg: RunConfig, d: dd.Dist, m: Method, dtype: torch.dtype, ckpt: str | None, log, lock, *,
+                  overwrite: bool, allow_data_change: bool) -> Run:
+    """``setup`` once rank 0 holds the run directory's lock."""
     if d.is_main:
+        check_out_dir(cfg.out, ckpt)
         prepare_run_dir(cfg.out, resume=ckpt is not None, overwrite=overwrite, log=log)
     if d.enabled:
         torch.distributed.barrier()
@@ -279,27 +357,32 @@ def setup(cfg: RunConfig, *, resume: str | None = None, overwrite: bool = False,
     sched = torch.optim.lr_scheduler.LambdaLR(optim, lambda s: linear_schedule(s, total, cfg.train.warmup_steps))
     start = 0
     save_dtype = export_dtype(cfg.checkpoint.dtype, cfg.model.student)
-    if ckpt:  # every rank its own shards and RNG (distill.checkpoint)
-        state = load_resume_state(ckpt, model=student, optim=optim, sched=sched, d=d, log=log)
+    if ckpt:  # every rank its own shards and RNG; checkpoint.json checked against them and total (distill.checkpoint)
+        state = load_resume_state(ckpt, model=student, optim=optim, sched=sched, d=d, log=log, total=total)
         check_data_fingerprint(state["data_fingerprint"], fingerprint, allow_change=allow_data_change,
                                checkpoint=ckpt, log=log)
         if state["world_size"] not in (None, d.world_size):
             log(f"resuming {ckpt}, written on {state['world_size']} ranks, on {d.world_size}")
         start = state["step"]
+        if start == total:
+            log(f"--resume {ckpt}: the run is already complete (step {start} of {total}): there is nothing to train")
+        else:
+            log(f"resuming {ckpt} at step {start} of {total}")
 
     metrics_path = os.path.join(cfg.out, "metrics.jsonl")
     if d.is_main:
         print(f"resolved config (world size {d.world_size}, micro-batch {micro} x {accum} accumulation, "
               f"{dtype}, {total} steps):\n{format_config(cfg)}", flush=True)
         write_run_config(os.path.join(cfg.out, "run_config.json"), cfg)
-        kept = kept_metrics_lines(metrics_path, start, log) if ckpt else []  # lines past the resumed step go
+        # lines past the resumed step go; a branch from another run's checkpoint starts with that run's
+        kept = kept_metrics_lines(metrics_source(cfg.out, ckpt), start, log) if ckpt else []
         atomic_write_text(metrics_path, "".join(kept))
     return Run(cfg=cfg, d=d, method=m, dtype=dtype, tokenizer=tokenizer, student=student, teacher=teacher,
                infer=infer, teacher_infer=teacher_infer, use_autocast=dtype != torch.float32 and not d.enabled,
                eos=eos_token_ids(tokenizer), pad=pad_token_id(tokenizer), examples=examples, batcher=batcher,
                micro=micro, accum=accum, total=total, optim=optim, sched=sched, start=start, fingerprint=fingerprint,
                base_generation=read_generation_config(source) if os.path.isdir(source) else None,
-               metrics_path=metrics_path, last_saved=ckpt, log=log, save_dtype=save_dtype)
+               metrics_path=metrics_path, last_saved=ckpt, log=log, save_dtype=save_dtype, lock=lock)
 
 
 # ---- the phases of a step ------------------------------------------------------------------------
@@ -535,9 +618,18 @@ def train(cfg: RunConfig, *, resume: str | None = None, overwrite: bool = False,
     ``resume``: a checkpoint, or a run directory (its latest checkpoint). ``overwrite``: start over
     in an ``out`` that holds a run, removing its checkpoints and metrics (logged; distill.run_dir).
     ``allow_data_change``: resume although the training file's fingerprint changed."""
+    run = setup(cfg, resume=resume, overwrite=overwrite, allow_data_change=allow_data_change)
+    try:
+        return _train_loop(run)
+    finally:
+        if run.lock is not None:
+            run.lock.release()
+
+
+def _train_loop(run: Run) -> list[dict]:
     from tqdm import tqdm
 
-    run = setup(cfg, resume=resume, overwrite=overwrite, allow_data_change=allow_data_change)
+    cfg = run.cfg
     bar = tqdm(total=run.total, initial=run.start, disable=not (run.d.is_main and cfg.log.tqdm), desc=cfg.method,
                dynamic_ncols=True)
     log = (bar.write if not bar.disable else print) if run.d.is_main else (lambda *_: None)

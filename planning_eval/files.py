@@ -21,7 +21,8 @@ import os
 import tempfile
 from pathlib import Path
 
-__all__ = ["atomic_path", "atomic_write_text", "atomic_write_bytes", "umask_mode", "disk_full"]
+__all__ = ["atomic_path", "atomic_write_text", "atomic_write_bytes", "umask_mode", "disk_full", "DirectoryLock",
+           "writable_directory"]
 
 _FULL = {errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC)}
 
@@ -74,3 +75,67 @@ def atomic_write_bytes(dest, data: bytes) -> None:
     """``dest`` holds ``data``, written atomically."""
     with atomic_path(dest) as tmp, open(tmp, "wb") as f:
         f.write(data)
+
+
+class DirectoryLock:
+    """An exclusive hold on a directory for one process: ``flock`` on ``DIR/.lock``, which records
+    the holder's pid. The kernel releases it when the process ends, however it ends (a killed run
+    leaves no stale lock); ``release`` ends it earlier. The file itself is left in place: removing it
+    would let a third process lock a new file while a second still waits on the old one."""
+
+    NAME = ".lock"
+
+    def __init__(self, directory, what: str = "directory"):
+        import fcntl
+
+        self.path = os.path.join(os.fspath(directory), self.NAME)
+        self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(self._fd, 64, 0).decode(errors="replace").strip()
+            os.close(self._fd)
+            self._fd = None
+            who = f"pid {holder}" if holder.isdigit() else "another process"
+            raise RuntimeError(f"{what} {directory} is in use by {who} (it holds {self.path}); wait for it to "
+                               "end, or use another directory") from None
+        except OSError as e:
+            os.close(self._fd)
+            self._fd = None
+            raise OSError(e.errno, f"cannot lock {self.path}: {e.strerror} (a file system without flock?)") from None
+        os.ftruncate(self._fd, 0)
+        os.pwrite(self._fd, f"{os.getpid()}\n".encode(), 0)
+
+    @property
+    def held(self) -> bool:
+        return self._fd is not None
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)  # closing the descriptor drops the flock
+            self._fd = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.release()
+
+    def __del__(self):
+        self.release()
+
+
+def writable_directory(path, flag: str = "--out") -> Path:
+    """``path`` as a directory this process can write into, created if missing; checked before any
+    work so that a result is never computed only to fail at its write. Raises naming ``flag``."""
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise NotADirectoryError(f"{flag} {p}: exists and is not a directory")
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=p, prefix=".write-probe-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise PermissionError(f"{flag} {p}: cannot write there ({e.strerror or e}); choose a writable folder") from None
+    return p

@@ -115,7 +115,7 @@ def test_layout_and_one_write_per_step(tmp_path, monkeypatch, fixture_data_dir):
     train(_cfg(fixture_data_dir, str(out)))
     monkeypatch.undo()
     assert len(writes["hf"]) == 2 and len(writes["dcp"]) == 2, writes
-    assert sorted(os.listdir(out)) == ["epoch_1", "metrics.jsonl", "run_config.json", "step_2", "step_4",
+    assert sorted(os.listdir(out)) == [".lock", "epoch_1", "metrics.jsonl", "run_config.json", "step_2", "step_4",
                                        "tokenizer"]
     for name, step in (("step_2", 2), ("step_4", 4), ("epoch_1", 4)):
         info = json.loads((out / name / "checkpoint.json").read_text())

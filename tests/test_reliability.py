@@ -93,11 +93,14 @@ def test_an_out_holding_a_run_is_refused_and_overwrite_is_explicit(tmp_path, cap
 
     out = str(tmp_path / "run")
     train(_sft(out, fixture_data_dir))
-    before = {n: os.path.getmtime(os.path.join(out, n)) for n in os.listdir(out)}
+    def files():  # .lock records the pid of the process that last held the directory
+        return {n: os.path.getmtime(os.path.join(out, n)) for n in os.listdir(out) if n != ".lock"}
+
+    before = files()
     with pytest.raises(FileExistsError, match=r"--out .*run already holds a run \(epoch_\d+|step_2.*metrics\.jsonl"
                                               r"\): pass --resume .* or choose another --out"):
         train(_sft(out, fixture_data_dir))
-    assert {n: os.path.getmtime(os.path.join(out, n)) for n in os.listdir(out)} == before  # nothing touched
+    assert files() == before  # nothing touched
     capsys.readouterr()
     train(_sft(out, fixture_data_dir), overwrite=True)
     log = capsys.readouterr().out

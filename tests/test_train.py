@@ -136,7 +136,7 @@ def test_resume_equals_uninterrupted(run, fixture_data_dir, sft_teacher_dir, tmp
     from safetensors.torch import load_file
     pa, pb = (load_file(os.path.join(d, "epoch_1", "model.safetensors")) for d in (out, cfg.out))
     assert max((pa[k] - pb[k]).abs().max().item() for k in pa) < 1e-6
-    assert train(cfg, resume=out) == []  # a run directory resumes from its latest checkpoint: step 4, done
+    assert train(cfg, resume=cfg.out) == []  # a run directory resumes from its latest checkpoint: step 4, done
     bad = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, lr=0.5))
     with pytest.raises(ValueError, match=r"another config \(fields \['train.lr'\]"):
         train(bad, resume=os.path.join(out, "step_2"))
