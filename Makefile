@@ -20,10 +20,10 @@ lint:
 	$(PYTHON) -m ruff check .
 
 mini: install
-	$(OMP_ENV) $(PYTHON) -m distill.pipeline --recipe mini --out runs/mini --workers 2
+	$(OMP_ENV) $(PYTHON) -m distill.experiment --recipe mini --out runs/mini --workers 2
 
 smoke: install
-	$(OMP_ENV) $(PYTHON) -m distill.pipeline --recipe smoke --out runs/smoke
+	$(OMP_ENV) $(PYTHON) -m distill.experiment --recipe smoke --out runs/smoke
 
 # The GPU acceptance check (bench/gpu_check.py, ~6 min on one H100 / H200; on a CPU it runs its stand-ins). It runs
 # offline from the tree on the node's own torch and installs nothing from an index: what the node lacks comes from

@@ -17,7 +17,7 @@ import argparse
 
 
 def _generate(args):
-    from distill.evaluate import main as evaluate_main  # the model side lives in distill
+    from distill.evaluation.evaluate import main as evaluate_main  # the model side lives in distill
 
     return evaluate_main(checkpoint=args.checkpoint, data=args.data, split=args.split, out=args.out,
                          max_new_tokens=args.max_new_tokens, batch_size=args.batch_size, limit=args.limit,
@@ -39,7 +39,7 @@ def _compare(args):
 
 
 def _closed_loop(args):
-    from distill.closed_loop import closed_loop  # the model planner lives in distill
+    from distill.evaluation.closed_loop import closed_loop  # the model planner lives in distill
 
     result = closed_loop(out=args.out, checkpoint=args.checkpoint, baseline=args.baseline, episodes=args.episodes,
                          seed=args.seed, duration=args.duration, replan_every=args.replan_every,
@@ -94,7 +94,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--collision-method", choices=methods)
     c.set_defaults(handler="compare")
 
-    g = sub.add_parser("generate", help="greedy answers of a checkpoint on a split (distill.evaluate)")
+    g = sub.add_parser("generate", help="greedy answers of a checkpoint on a split (distill.evaluation.evaluate)")
     g.add_argument("--checkpoint", required=True)
     g.add_argument("--data", required=True)
     g.add_argument("--split", default="val")

@@ -2,10 +2,10 @@
 [--teacher CKPT] --out RUN [--resume DIR] [--section.field=value ...]`` (also under torchrun).
 
 ``--dry-run [--world-size N]`` builds the configured models on the meta device and prints parameter
-counts, the FSDP layout and a per-GPU memory estimate (distill/dryrun.py), without weights or a GPU.
+counts, the FSDP layout and a per-GPU memory estimate (distill/training/dryrun.py), without weights or a GPU.
 
 Outputs: ``RUN/epoch_<k>/`` (and ``RUN/step_<n>/``) HF model directories with the tokenizer,
-``run_config.json`` and the resume state; ``RUN/metrics.jsonl``. See distill/trainer.py.
+``run_config.json`` and the resume state; ``RUN/metrics.jsonl``. See distill/training/trainer.py.
 """
 import argparse
 import dataclasses
@@ -13,9 +13,9 @@ import sys
 
 
 def parse_args(argv=None):
-    from distill.config import METHODS, apply_overrides, describe
-    from distill.methods import METHODS as METHOD_TABLE
-    from distill.presets import RUN_PRESETS, build_preset
+    from distill.training.config import METHODS, apply_overrides, describe
+    from distill.training.methods import METHODS as METHOD_TABLE
+    from distill.training.presets import RUN_PRESETS, build_preset
 
     if argv is not None and "--help-config" in argv or argv is None and "--help-config" in sys.argv[1:]:
         print(describe())
@@ -23,7 +23,7 @@ def parse_args(argv=None):
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 epilog="Any --section.field=value overrides a config field; --help-config lists "
-                                       "them all with their defaults and meaning (distill/config.py).")
+                                       "them all with their defaults and meaning (distill/training/config.py).")
     p.add_argument("--method", required=True, help="; ".join(f"{m.name}: {m.doc}" for m in METHOD_TABLE.values()))
     p.add_argument("--config", default="tiny", help=f"run preset: {list(RUN_PRESETS)}")
     p.add_argument("--data", default=None, help="directory with train.json (planning_eval.synthetic layout)")
@@ -54,10 +54,10 @@ def parse_args(argv=None):
 def main(argv=None):
     cfg, args = parse_args(argv)
     if args.dry_run:
-        from distill.dryrun import dry_run
+        from distill.training.dryrun import dry_run
 
         return dry_run(cfg, world_size=args.world_size)
-    from distill.trainer import main_entry
+    from distill.training.trainer import main_entry
 
     return main_entry(cfg, resume=args.resume, overwrite=args.overwrite, allow_data_change=args.allow_data_change)
 

@@ -37,8 +37,8 @@ def synthetic_data_and_tokenizer(data: str, num_train: int, num_val: int, *, see
 
 
 def tokenizer_for(data: str, vocab_size: int, *, splits=("train",), numbers: str = "digits"):
-    """A BPE (``distill.tokenizer.train_tokenizer``) trained on the messages of ``data``'s ``splits``."""
-    from distill.tokenizer import train_tokenizer
+    """A BPE (``distill.qwen3.tokenizer.train_tokenizer``) trained on the messages of ``data``'s ``splits``."""
+    from distill.qwen3.tokenizer import train_tokenizer
     from planning_eval import load_messages
     from planning_eval.layout import split_file
 
@@ -50,10 +50,10 @@ def tokenizer_for(data: str, vocab_size: int, *, splits=("train",), numbers: str
 def save_tiny_teacher(path: str, tokenizer, run_config, seed: int = 1) -> str:
     """A random ``tiny-teacher`` at the tokenizer's vocabulary (rounded up to 64), saved as a
     training checkpoint at ``path``; returns ``path``."""
-    from distill.checkpoint import save_checkpoint
-    from distill.model import CausalLM
-    from distill.presets import model_preset
-    from distill.tokenizer import model_vocab_size
+    from distill.qwen3.model import CausalLM
+    from distill.qwen3.tokenizer import model_vocab_size
+    from distill.training.checkpoint import save_checkpoint
+    from distill.training.presets import model_preset
 
     model = CausalLM(model_preset("tiny-teacher", model_vocab_size(tokenizer)), seed=seed)
     save_checkpoint(path, model_state=model.state_dict(), model_config=model.config, tokenizer=tokenizer,

@@ -5,9 +5,9 @@ for a tiny checkpoint and for the baselines, and the share of the time spent in 
     python bench/closed_loop.py --episodes 32 --max-new-tokens 512 --device cuda
 
 Setup (in a temporary folder): 256 synthetic frames (``planning_eval.synthetic``) to train a byte-level BPE
-on (``distill.tokenizer.train_tokenizer``, the miniature's ``decimal`` number split), and a randomly
+on (``distill.qwen3.tokenizer.train_tokenizer``, the miniature's ``decimal`` number split), and a randomly
 initialised ``--model`` preset (``tiny-teacher``, the miniature's teacher, ~0.9 M parameters) at its
-vocabulary, saved with the tokenizer; ``distill.closed_loop.ModelPlanner`` loads it as ``eval.py
+vocabulary, saved with the tokenizer; ``distill.evaluation.closed_loop.ModelPlanner`` loads it as ``eval.py
 closed-loop --checkpoint`` does (greedy, one batched ``rollout.generate`` per tick for all episodes).
 A random model rarely writes a parsable trajectory, so it decodes the full ``--max-new-tokens`` at every
 tick (the fallback then drives): the cost of a planner that writes answers that long.
@@ -30,10 +30,10 @@ import time
 import torch
 from _common import print_figures, tokenizer_for  # also puts the repository root on sys.path
 
-from distill.closed_loop import ModelPlanner
-from distill.model import CausalLM
-from distill.presets import model_preset
-from distill.tokenizer import model_vocab_size, save_tokenizer
+from distill.evaluation.closed_loop import ModelPlanner
+from distill.qwen3.model import CausalLM
+from distill.qwen3.tokenizer import model_vocab_size, save_tokenizer
+from distill.training.presets import model_preset
 from planning_eval import closed_loop as sim
 from planning_eval.synthetic import generate_episodes, write_dataset
 
@@ -65,7 +65,7 @@ def main():
     ap.add_argument("--replan-every", type=float, default=1.0)
     ap.add_argument("--max-new-tokens", type=int, default=160, help="the miniature's answers are 100-170 tokens")
     ap.add_argument("--batch-size", type=int, default=16)
-    ap.add_argument("--model", default="tiny-teacher", help="a distill.presets model preset, randomly initialised")
+    ap.add_argument("--model", default="tiny-teacher", help="a model preset (distill.training.presets), random weights")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--repeats", type=int, default=3, help="runs of each baseline (best kept)")
     ap.add_argument("--seed", type=int, default=0)

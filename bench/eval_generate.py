@@ -1,17 +1,17 @@
 """Evaluation-generation benchmark (docs/benchmarks.md E2): greedy answers for a validation split through
-the project's path (``distill.evaluate.generate_answers`` -> ``rollout.generate``) vs a loop over HF
+the project's path (``distill.evaluation.evaluate.generate_answers`` -> ``rollout.generate``) vs a loop over HF
 ``generate`` on the same checkpoint.
 
     python bench/eval_generate.py                      # CPU: 64 synthetic val frames, 128 new tokens, batch 16
     python bench/eval_generate.py --device cuda --dtype bfloat16 --num-val 256
 
 Setup (all in a temporary folder): a synthetic dataset (``planning_eval.synthetic``), a byte-level
-BPE trained on its messages (``distill.tokenizer.train_tokenizer``), the reference tiny model
+BPE trained on its messages (``distill.qwen3.tokenizer.train_tokenizer``), the reference tiny model
 (Qwen3 architecture, 4 layers, hidden 256, 4 q / 2 kv heads, head_dim 64, MLP 768, tied; vocab =
-the tokenizer's, padded to a multiple of 64), randomly initialised by ``distill.model.CausalLM``,
+the tokenizer's, padded to a multiple of 64), randomly initialised by ``distill.qwen3.model.CausalLM``,
 saved with its tokenizer and loaded twice: by ``CausalLM.from_pretrained`` (as ``eval.py generate``
 does) and by ``transformers.AutoModelForCausalLM.from_pretrained``. The prompts are the val frames'
-system + user messages rendered with the checkpoint's chat template (``distill.data.render``).
+system + user messages rendered with the checkpoint's chat template (``distill.training.data.render``).
 
 Both contenders get the same prompts in the same batches (sorted by token length, as
 ``generate_answers`` batches them; batch 16), left padding with an attention mask, greedy decoding,
@@ -34,10 +34,10 @@ import torch
 from _common import print_figures, sync, synthetic_data_and_tokenizer  # also puts the repository root on sys.path
 
 import planning_eval
-from distill.data import render
-from distill.evaluate import generate_answers
-from distill.model import CausalLM, Qwen3Config
-from distill.tokenizer import eos_token_ids, load_tokenizer, model_vocab_size, pad_token_id, save_tokenizer
+from distill.evaluation.evaluate import generate_answers
+from distill.qwen3.model import CausalLM, Qwen3Config
+from distill.qwen3.tokenizer import eos_token_ids, load_tokenizer, model_vocab_size, pad_token_id, save_tokenizer
+from distill.training.data import render
 from planning_eval.layout import split_file
 
 TINY = dict(hidden_size=256, intermediate_size=768, num_hidden_layers=4, num_attention_heads=4,

@@ -3,20 +3,20 @@
     OMP_WAIT_POLICY=PASSIVE python bench/gkd_vs_trl.py [--steps 5] [--rounds 2] [--threads 2] [--overlap]
 
 The setting of issue 16: the same tiny teacher and student directories (random ``tiny-teacher`` /
-``tiny-student`` at the synthetic data's tokenizer, saved once with ``distill.checkpoint.save_checkpoint``),
+``tiny-student`` at the synthetic data's tokenizer, saved once with ``distill.training.checkpoint.save_checkpoint``),
 64 synthetic examples, lambda 1 (every micro-batch on-policy), beta 0.5, temperature 0.9, 128 new
 tokens, global batch 4 = 2 x 2 micro-batches, fp32, ``--threads`` threads. Each run is a fresh
 process (``--child ours|trl``), the two alternated for ``--rounds`` rounds; a run's figure is its
-mean wall time per optimizer step after the first (warm-up). Ours: ``distill.trainer.train``'s
+mean wall time per optimizer step after the first (warm-up). Ours: ``distill.training.trainer.train``'s
 ``t_step``; TRL: the time between consecutive ``on_step_end`` callbacks (HF Trainer generates before
 ``on_step_begin``, so that is the interval that holds the whole step), with gradient checkpointing
 off like ours (TRL's config defaults it on, and with it ``generate`` runs without a KV cache:
 ~14.5 s per 128-token micro-batch here instead of ~2.7 s). Both see the examples in
 file order (no shuffle; TRL through a sequential sampler) and the same pre-tokenised rows (our
-``distill.data.load_examples``: prompt ids, answer ids). A last pair of runs at lambda 0 (the
+``distill.training.data.load_examples``: prompt ids, answer ids). A last pair of runs at lambda 0 (the
 dataset's answers, no sampling) checks that the first step's losses agree. ``--overlap`` adds a third
 run per round, ours with ``train.overlap_teacher_prompts=true`` (off by default: it changes the
-teacher's floats by reduction order; distill/teacher_prompts.py).
+teacher's floats by reduction order; distill/training/teacher_prompts.py).
 
 Without TRL (``import trl`` fails) it prints a SKIP line for the TRL side and times ours alone.
 Prints a table, then one JSON line.
@@ -48,10 +48,10 @@ def trl_available() -> bool:
 
 def build(work: str, num_train: int) -> None:
     """Synthetic data, tokenizer, and the teacher and student directories, under ``work``."""
-    from distill.checkpoint import save_checkpoint
-    from distill.model import CausalLM
-    from distill.presets import model_preset, tiny
-    from distill.tokenizer import model_vocab_size
+    from distill.qwen3.model import CausalLM
+    from distill.qwen3.tokenizer import model_vocab_size
+    from distill.training.checkpoint import save_checkpoint
+    from distill.training.presets import model_preset, tiny
 
     data = os.path.join(work, "data")
     tok = _common.synthetic_data_and_tokenizer(data, num_train, 4)
@@ -63,9 +63,9 @@ def build(work: str, num_train: int) -> None:
 
 
 def examples(work: str):
-    from distill.data import load_examples
-    from distill.presets import tiny
-    from distill.tokenizer import load_tokenizer
+    from distill.qwen3.tokenizer import load_tokenizer
+    from distill.training.data import load_examples
+    from distill.training.presets import tiny
 
     cfg = tiny("gkd")
     tok = load_tokenizer(os.path.join(work, "student"))
@@ -76,8 +76,8 @@ def examples(work: str):
 def child_ours(work: str, lmbda: float, steps: int, overlap: bool = False) -> dict:
     import dataclasses
 
-    from distill.presets import tiny
-    from distill.trainer import train
+    from distill.training.presets import tiny
+    from distill.training.trainer import train
 
     cfg = tiny("gkd", student=os.path.join(work, "student"), teacher=os.path.join(work, "teacher"))
     cfg = dataclasses.replace(
@@ -102,7 +102,7 @@ def child_trl(work: str, lmbda: float, steps: int) -> dict:
     from transformers.utils import logging as hf_logging
     from trl.experimental.gkd import GKDConfig, GKDTrainer
 
-    from distill.tokenizer import load_tokenizer
+    from distill.qwen3.tokenizer import load_tokenizer
 
     hf_logging.set_verbosity_error()
     tok = load_tokenizer(os.path.join(work, "student"))

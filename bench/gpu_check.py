@@ -24,7 +24,7 @@ section starts only if its estimated cost (``SECTIONS_SPEC``: seconds on one H10
 First a child probes the environment: torch, CUDA, cuDNN and driver versions, the GPU (name, memory, SMs), the
 modules above, and for each attention path of the project at its exact shapes (``SDPA_PATHS``) the SDPA
 backend torch picks and the backends that accept it. Then the sections, most informative first:
-  G1         the sampler at the Qwen3-1.7B shape (``distill.presets.model_preset("qwen3-1.7b")``, random
+  G1         the sampler at the Qwen3-1.7B shape (``distill.training.presets.model_preset("qwen3-1.7b")``, random
              weights, bf16) at batch 8 and 64: ragged 896-1,024-token prompts, 256 new greedy tokens (the graph
              step's cache is ``rollout.cache_bucket(P + 256)`` = 1,280 slots, the ~1.3k context of G1), through
              ``rollout.generate`` with ``cuda_graph=True`` and ``False``: tokens/s, the decode step ((full -
@@ -39,9 +39,9 @@ backend torch picks and the backends that accept it. Then the sections, most inf
              ``qwen3-8b`` bf16 written as an HF checkpoint directory (with a BPE trained on synthetic scenes),
              prompts padded to ~1,024 tokens, 512 new tokens, the ``paper_gkd`` config (batch 8 = micro-batch 2
              x accumulation 4 on one GPU, every row on-policy by default: ``--g3-lmbda``), ``--g3-steps`` steps of
-             the trainer's own phases (``distill.trainer.setup`` / ``train_step`` / ``log_step``). Runs with
+             the trainer's own phases (``distill.training.trainer.setup`` / ``train_step`` / ``log_step``). Runs with
              ``PYTORCH_CUDA_ALLOC_CONF=expandable_segments:True`` (unless the caller set one). Skipped before it
-             allocates when ``distill.dryrun.estimate``'s plan less its CUDA-context line exceeds the free
+             allocates when ``distill.training.dryrun.estimate``'s plan less its CUDA-context line exceeds the free
              memory (``torch.cuda.mem_get_info``), or the disk cannot take the teacher. Figures: the phase times
              of metrics.jsonl and peak allocated / (plan - context line): ``max_memory_allocated`` never counts
              the context. Without CUDA: 1 step at the tiny presets' shapes (the paper-shape figures skipped).
@@ -55,7 +55,7 @@ backend torch picks and the backends that accept it. Then the sections, most inf
              tokens (both variants, their losses compared) and at G2's own shape, 8 x 1,536 tokens (the fused
              loss against its 3 GB target; the plain one attempted, an out-of-memory recorded as such).
              Without CUDA: skipped, and a tiny fp32 check that the two losses and their gradients agree.
-  smoke      ``distill.pipeline.run_pipeline(RECIPES["smoke"], DIR/smoke)`` on the available device (a
+  smoke      ``distill.experiment.pipeline.run_pipeline(RECIPES["smoke"], DIR/smoke)`` on the available device (a
              fresh folder each time; ~30 s on a 2-core CPU); needs shapely (scoring, closed loop). Skipped
              with ``--quick``.
 
@@ -150,8 +150,8 @@ def free_cuda() -> None:
 def random_model(preset: str, vocab, device, dtype, seed: int):
     """``CausalLM(model_preset(preset, vocab))`` randomly initialised directly on ``device`` in
     ``dtype`` (no fp32 copy of an 8B model on the way)."""
-    from distill.model import CausalLM
-    from distill.presets import model_preset
+    from distill.qwen3.model import CausalLM
+    from distill.training.presets import model_preset
 
     prev = torch.get_default_dtype()
     torch.set_default_dtype(dtype)
@@ -301,11 +301,11 @@ def sdpa_flags() -> dict:
 
 
 def sdpa_paths(cuda: bool) -> dict:
-    """The attention calls of ``distill.model.Attention._attend`` at the shapes the project runs them (on a
+    """The attention calls of ``distill.qwen3.model.Attention._attend`` at the shapes the project runs them (on a
     CPU at the tiny-student shape, short): name -> (description, q, k, v shapes, mask shape or None,
     is_causal, enable_gqa, backward). On CUDA the student is Qwen3-1.7B (16 query, 8 K/V heads, head_dim
     128), the teacher Qwen3-8B (32, 8, 128): G1's prefill and decode, G3's training and scoring."""
-    from distill.presets import model_preset
+    from distill.training.presets import model_preset
 
     s = model_preset("qwen3-1.7b" if cuda else "tiny-student", 1024)
     t = model_preset("qwen3-8b" if cuda else "tiny-teacher", 1024)
@@ -720,7 +720,7 @@ def section_g2(args, ctx) -> dict:
 def pad_prompts(data: str, tokenizer, target: int) -> list[int]:
     """Lengthen each training record's user message (with text of the other records) until its
     rendered prompt has about ``target`` tokens (never more); returns the prompt lengths."""
-    from distill.data import render
+    from distill.training.data import render
     from planning_eval import load_messages
     from planning_eval.layout import split_file
     from planning_eval.loaders import write_jsonl
@@ -759,7 +759,7 @@ def pad_prompts(data: str, tokenizer, target: int) -> list[int]:
 def save_random_teacher(path: str, preset: str, tokenizer, device, dtype, seed: int = 1) -> int:
     """A random ``preset`` built on ``device`` in ``dtype``, saved as an HF checkpoint directory with
     ``tokenizer`` (what ``_common.save_tiny_teacher`` does for the tiny teacher); returns its parameters."""
-    from distill.checkpoint import save_checkpoint
+    from distill.training.checkpoint import save_checkpoint
 
     model = random_model(preset, None, device, dtype, seed)
     state = {k: v.cpu() for k, v in model.state_dict().items()}
@@ -773,9 +773,9 @@ def save_random_teacher(path: str, preset: str, tokenizer, device, dtype, seed: 
 def section_g3(args, ctx) -> dict:
     from tqdm import tqdm
 
-    from distill import trainer
-    from distill.dryrun import estimate
-    from distill.presets import paper_gkd
+    from distill.training import trainer
+    from distill.training.dryrun import estimate
+    from distill.training.presets import paper_gkd
 
     cuda = ctx["cuda"]
     dev = "cuda" if cuda else "cpu"
@@ -815,7 +815,7 @@ def section_g3(args, ctx) -> dict:
         plan = est["total_gib"] - ctx_line
         if plan > free / GIB:
             return {**res, "rows": rows, "status": f"skipped: plan {plan:.1f} GiB > free {free / GIB:.1f} GiB "
-                    f"(distill.dryrun.estimate for 1 GPU, less its {ctx_line:.2f} GiB CUDA-context line)"}
+                    f"(distill.training.dryrun.estimate for 1 GPU, less its {ctx_line:.2f} GiB CUDA-context line)"}
         need = 2 * est["teacher_params"] + GIB
         free_disk = shutil.disk_usage(work).free
         if free_disk < need:
@@ -892,7 +892,7 @@ def section_g3(args, ctx) -> dict:
 
 # ---- smoke ---------------------------------------------------------------------------------------
 def section_smoke(args, ctx) -> dict:
-    from distill.pipeline import RECIPES, run_pipeline
+    from distill.experiment.pipeline import RECIPES, run_pipeline
 
     out = os.path.join(args.out, "smoke")
     shutil.rmtree(out, ignore_errors=True)  # a fresh run: the pipeline would reuse finished stages

@@ -20,7 +20,7 @@ import torch
 from _common import print_figures  # also puts the repository root on sys.path
 from sampler import PRESETS, gpt_driver_prompts, round_times
 
-from distill.model import CausalLM, Qwen3Config
+from distill.qwen3.model import CausalLM, Qwen3Config
 from rollout import generate
 
 SHAPES = dict(PRESETS)

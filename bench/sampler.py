@@ -15,7 +15,7 @@ Figures (same process, same weights, same prompts: 8 ragged left-padded prompts 
       tokens of each row's own; 160 new, per-row seeds, T 0.9, and greedy): tokens/s with the shared prefix
       (the default) / without (``share_prefix=False``), and with ``--baseline DIR`` (a source tree of an
       older commit, e.g. ``git archive HEAD | tar -x -C DIR``) the same rollouts through that tree's
-      ``rollout`` and ``distill/model.py`` in this process, with whether its tokens are identical.
+      ``rollout`` and ``distill/qwen3/model.py`` in this process, with whether its tokens are identical.
       ``--rollout-threads N`` runs this tree's S7 rollouts at ``num_threads=N`` (the trainer's
       ``sampling.rollout_threads``) while the baseline keeps the process's thread count.
   SD  with ``--baseline``: one cached decode step (B 8, a 700-token context) of this tree's model and of
@@ -37,8 +37,8 @@ import time
 import torch
 from _common import print_figures, sync  # also puts the repository root on sys.path
 
-from distill.checkpoint_io import hf_name
-from distill.model import CausalLM, Qwen3Config
+from distill.qwen3.hf_io import hf_name
+from distill.qwen3.model import CausalLM, Qwen3Config
 from rollout import KVCache, generate
 
 PRESETS = {
@@ -81,7 +81,7 @@ def best_times(fns, device, repeats):
 
 def load_baseline(root):
     """``(generate, CausalLM, KVCache)`` of another source tree's ``rollout`` package and
-    ``distill/model.py``, imported under other names (``baseline_rollout``, ``baseline_model``) next
+    ``distill/qwen3/model.py``, imported under other names (``baseline_rollout``, ``baseline_model``) next
     to this tree's."""
     import glob
     import os
@@ -102,7 +102,7 @@ def load_baseline(root):
         exec(compile(src, path, "exec"), mod.__dict__)
         if name != "__init__":
             setattr(pkg, name, mod)
-    assert glob.glob(os.path.join(root, "distill", "model.py")), f"{root}: no distill/model.py"
+    assert glob.glob(os.path.join(root, "distill", "model.py")), f"{root}: no distill/qwen3/model.py"
     model_mod = types.ModuleType("baseline_model")
     sys.modules["baseline_model"] = model_mod
     path = os.path.join(root, "distill", "model.py")

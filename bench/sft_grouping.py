@@ -5,7 +5,7 @@
 Builds mini-recipe-like synthetic data (planning_eval.synthetic, ``--max-objects`` per scene), a
 tokenizer trained on it and a random tiny-teacher, then times ``--steps`` SFT steps of batch 8
 (one micro-batch, the mini recipe's layout) twice from the same start: plain shuffled batches, then
-length-grouped ones (distill/batcher.py rule 7): the same work (valid tokens) in fewer padded columns.
+length-grouped ones (distill/training/batcher.py rule 7): the same work (valid tokens) in fewer padded columns.
 The first step of each run warms up and is not counted. Prints the mean seconds per step, the padded
 tokens per step and the ratio, and last one JSON line.
 """
@@ -29,8 +29,8 @@ def main(argv=None):
 
     import torch
 
-    from distill.presets import tiny
-    from distill.trainer import train
+    from distill.training.presets import tiny
+    from distill.training.trainer import train
 
     work = tempfile.mkdtemp(prefix="bench_sft_grouping_")
     data = os.path.join(work, "data")

@@ -35,7 +35,7 @@ HERE = Path(_common.__file__).resolve().parent.parent
 @functools.lru_cache(maxsize=None)
 def _tree_fields(tree: Path) -> dict[str, set[str] | None]:
     """``{section: field names}`` of the tree's RunConfig (None for a top-level field), read in a child."""
-    code = ("import dataclasses, json, typing; from distill.config import RunConfig; "
+    code = ("import dataclasses, json, typing; from distill.training.config import RunConfig; "
             "h = typing.get_type_hints(RunConfig); "
             "print(json.dumps({f.name: ([g.name for g in dataclasses.fields(h[f.name])] "
             "if dataclasses.is_dataclass(h[f.name]) else None) for f in dataclasses.fields(RunConfig)}))")

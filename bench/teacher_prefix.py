@@ -6,7 +6,7 @@ Issue 16's lever "the teacher's scoring can reuse a prefix cache": every GPT-Dri
 with the same system message, so the teacher could run it once per micro-batch and score the rest
 of each row against its K/V. For each teacher shape and micro-batch size below: random weights, B
 rows of a GPT-Driver-length prompt (250 shared tokens + 250-450 of each row's own, as S7) and 128
-completion tokens, laid out as the trainer's micro-batches are (``distill.data.collate``: right-padded
+completion tokens, laid out as the trainer's micro-batches are (``distill.training.data.collate``: right-padded
 to a multiple of 64 columns).
   * whole: ``model.hidden_states(tokens, attn)``, what the trainer runs (one causal forward over
     the right-padded rows: SDPA's causal kernel without a mask);
@@ -29,9 +29,9 @@ import torch
 from _common import print_figures  # also puts the repository root on sys.path
 from sampler import PRESETS, gpt_driver_prompts, round_times
 
-from distill.data import collate
-from distill.model import CausalLM, Qwen3Config
-from distill.presets import model_preset
+from distill.qwen3.model import CausalLM, Qwen3Config
+from distill.training.data import collate
+from distill.training.presets import model_preset
 from rollout import KVCache, shared_prefix_length
 
 MODELS = {  # name -> its config

@@ -7,10 +7,10 @@
 The miniature is a real experiment only if its teacher beats the constant-velocity baseline.
 This runs the mini recipe's teacher stage by itself, with what is being varied as options: the
 synthetic data of the mini recipe (written to ``DIR/data`` unless ``--data`` names an existing one),
-a BPE trained on it with the chosen number split (``distill.tokenizer``), the ``tiny-teacher``
+a BPE trained on it with the chosen number split (``distill.qwen3.tokenizer``), the ``tiny-teacher``
 preset with ``--model`` overrides, SFT with the mini recipe's training config
-(``distill.pipeline._train_config``: batch 8, length-grouped), then greedy evaluation of the chosen
-epochs' checkpoints on val (``distill.evaluate``) next to constant velocity on the same frames.
+(``distill.experiment.pipeline._train_config``: batch 8, length-grouped), then greedy evaluation of the chosen
+epochs' checkpoints on val (``distill.evaluation.evaluate``) next to constant velocity on the same frames.
 Prints a table and last one JSON line. Not a test: a learning experiment that takes minutes.
 """
 import argparse
@@ -44,12 +44,13 @@ def main(argv=None):
 
     import torch
 
-    from distill.evaluate import evaluate_checkpoint
-    from distill.model import CausalLM
-    from distill.pipeline import RECIPES, _checkpoints, _train_config, constant_velocity_metrics
-    from distill.presets import model_preset
-    from distill.tokenizer import model_vocab_size, save_tokenizer
-    from distill.trainer import train
+    from distill.evaluation.evaluate import evaluate_checkpoint
+    from distill.experiment.pipeline import RECIPES, _checkpoints, _train_config
+    from distill.experiment.report import constant_velocity_metrics
+    from distill.qwen3.model import CausalLM
+    from distill.qwen3.tokenizer import model_vocab_size, save_tokenizer
+    from distill.training.presets import model_preset
+    from distill.training.trainer import train
     from planning_eval import synthetic
     from planning_eval.layout import split_file
 

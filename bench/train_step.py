@@ -4,7 +4,7 @@
                                                  [--rollout-threads N | none] [--overlap-teacher-prompts]
 
 Builds synthetic data (planning_eval.synthetic), a tiny-teacher checkpoint (random init, with the
-tokenizer trained on the data) and runs ``distill.trainer.train`` for ``--steps`` GKD steps of the
+tokenizer trained on the data) and runs ``distill.training.trainer.train`` for ``--steps`` GKD steps of the
 tiny preset (tiny-student, batch 4 = 2 x 2, T=0.9), on-policy share ``--lmbda`` (1.0: every micro-batch
 is sampled, the step that D4 times), the rollouts at ``--rollout-threads`` intra-op threads (default:
 the preset's ``sampling.rollout_threads``, 1; ``none``: the process's), with
@@ -39,8 +39,8 @@ def main(argv=None):
 
     import torch
 
-    from distill.presets import tiny
-    from distill.trainer import train
+    from distill.training.presets import tiny
+    from distill.training.trainer import train
 
     work = tempfile.mkdtemp(prefix="bench_train_step_")
     data = os.path.join(work, "data")

@@ -1,10 +1,13 @@
-"""drive-distill training: SFT, GKD and the dense-feedback RL baseline for Qwen3 planners.
+"""drive-distill: SFT, GKD and the dense-feedback RL baseline for Qwen3 planners.
 
-Import-light on purpose (no submodule is imported here). The pieces, one concept per file:
-``config`` (typed RunConfig, overrides), ``presets`` (run and model presets), ``tokenizer`` (a
-Qwen-style BPE for preset models), ``data`` (chat rendering, answer-only labels, collation),
-``batcher`` (the step plan: coins, sharding, seeds), ``distributed`` (FSDP2 helpers),
-``checkpoint`` (HF directories + resume state), ``run_setup`` (tokenizer / student / teacher),
-``trainer`` (the loop), ``model`` / ``checkpoint_io`` / ``qwen3_config`` (the Qwen3 model, its HF
-I/O and its config; ``model`` -> ``checkpoint_io`` -> ``qwen3_config``, never back).
+Four sub-packages, each importing only those below it (docs/interfaces.md; tests/test_imports.py):
+
+- ``distill.qwen3``: the Qwen3 model family: model, ``config.json`` fields, tokenizer, chat
+  templates, Hugging Face directory I/O;
+- ``distill.training``: the run config and presets, the method table, data, batcher, FSDP,
+  checkpoints, run directory, dry run and the training loop;
+- ``distill.evaluation``: greedy evaluation, the closed-loop model planner, digit losses;
+- ``distill.experiment``: the miniature (``python -m distill.experiment``).
+
+Import-light on purpose: no sub-package is imported here.
 """

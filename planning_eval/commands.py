@@ -2,7 +2,7 @@
 
 Each takes keyword arguments named after ``eval.py``'s options (``--collision-method`` is
 ``collision_method``; only ``eval.py`` parses the command line) and returns the metrics dict it
-wrote or printed. ``generate`` lives in ``distill.evaluate`` (it needs a model). Data folder paths
+wrote or printed. ``generate`` lives in ``distill.evaluation.evaluate`` (it needs a model). Data folder paths
 come from ``planning_eval.layout`` (``--data DIR`` scores against ``DIR/gt``, the val ground truth).
 
 Inputs are checked before anything is scored (``loaders`` and ``metrics`` docstrings): every pickle

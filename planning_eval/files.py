@@ -10,7 +10,7 @@ full disk (ENOSPC, EDQUOT) is restated to name what was being written.
 
 ``atomic_write_text`` and ``atomic_write_bytes`` are the two common cases. It lives in
 ``planning_eval`` (the lowest package that writes files) so that ``distill`` can use it too
-without an import pointing upwards; ``distill.run_dir`` removes ``.NAME.tmp-*`` leftovers of a
+without an import pointing upwards; ``distill.training.run_dir`` removes ``.NAME.tmp-*`` leftovers of a
 killed process.
 """
 from __future__ import annotations

@@ -41,7 +41,7 @@ The forward contract a model must satisfy ("any model" works if it has these):
     ``is_causal``, or the additive float mask built once per forward). For ``cuda_graph=True`` the
     forward must also be capturable: no host synchronisation, and read the cache only through
     ``cache.update``.
-    ``distill.model.CausalLM`` implements this (``forward_cached`` goes through ``model(...)``).
+    ``distill.qwen3.model.CausalLM`` implements this (``forward_cached`` goes through ``model(...)``).
 Finished rows keep being computed (static batch) but their tokens are forced to pad and their
 outputs ignored; every decode slot is a valid key, which no real token of that row ever sees
 after its EOS anyway.

@@ -107,7 +107,7 @@ def write_synthetic_data(out_dir: str | os.PathLike, num_train: int = 16, num_va
 def tiny_cfg(method: str, data: str, out: str, *, model: str | None = None, teacher: str | None = None,
              steps: int = 3, **train_overrides):
     """The tiny preset, shortened for tests (3 steps, 12 new tokens, no tqdm)."""
-    from distill.presets import build_preset
+    from distill.training.presets import build_preset
 
     cfg = build_preset("tiny", method, student=model or ("tiny-teacher" if method == "sft" else "tiny-student"),
                        teacher=teacher)
@@ -136,7 +136,7 @@ def tiny_run_cfg(method: str, data: str, out: str, *, teacher: str | None = None
 def train_tiny_run(method: str, data: str, out: str, *, teacher: str | None = None, steps: int = 4,
                    model: str | None = None) -> TinyRun:
     """Train ``tiny_run_cfg(...)`` into ``out``."""
-    from distill.trainer import train
+    from distill.training.trainer import train
 
     return TinyRun(train(tiny_run_cfg(method, data, out, teacher=teacher, steps=steps, model=model)), out)
 
@@ -153,10 +153,10 @@ def sft_teacher_path(run_dir: str) -> str:
 
 
 def tiny_qwen3_config(vocab_size: int = 96, *, tied: bool = True, heads: int = 4, kv: int = 2, **overrides):
-    """A ``distill.model.Qwen3Config`` of a two-layer model small enough for exact parity tests on a
+    """A ``distill.qwen3.model.Qwen3Config`` of a two-layer model small enough for exact parity tests on a
     CPU: hidden 64, MLP 80, head_dim 16, RoPE theta 1e4, init std 0.1; ``overrides`` are further
     Qwen3Config fields (max_window_layers follows num_hidden_layers unless given)."""
-    from distill.model import Qwen3Config
+    from distill.qwen3.model import Qwen3Config
 
     fields = dict(vocab_size=vocab_size, hidden_size=64, intermediate_size=80, num_hidden_layers=2,
                   num_attention_heads=heads, num_key_value_heads=kv, head_dim=16, rope_theta=10000.0,

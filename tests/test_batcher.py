@@ -1,7 +1,7 @@
-"""distill.batcher: coin / fraction mixing, rank sharding, world-size independence."""
+"""distill.training.batcher: coin / fraction mixing, rank sharding, world-size independence."""
 import pytest
 
-from distill.batcher import Batcher
+from distill.training.batcher import Batcher
 
 
 def plan(world, rank, **kw):
@@ -70,7 +70,7 @@ def test_errors():
 def test_group_by_length_visits_every_example_and_groups_lengths():
     import numpy as np
 
-    from distill.batcher import MEGA_BATCHES
+    from distill.training.batcher import MEGA_BATCHES
 
     rng = np.random.default_rng(0)
     n, B = 2 * MEGA_BATCHES * 8 + 13, 8  # two mega-batches, a partial third, a dropped tail

@@ -1,4 +1,4 @@
-"""distill.chat: the two chat templates, how they are recognised, and how the template travels
+"""distill.qwen3.chat: the two chat templates, how they are recognised, and how the template travels
 from the teacher to its students and into every checkpoint (saved so transformers renders it)."""
 import copy
 import dataclasses
@@ -8,9 +8,9 @@ import os
 import pytest
 from test_planning_format import EXPECTED_SYSTEM
 
-from distill.chat import CHAT_TEMPLATES, QWEN3_TEMPLATE, set_chat_template, template_kind
-from distill.data import load_examples
-from distill.tokenizer import load_tokenizer, save_tokenizer, train_tokenizer
+from distill.qwen3.chat import CHAT_TEMPLATES, QWEN3_TEMPLATE, set_chat_template, template_kind
+from distill.qwen3.tokenizer import load_tokenizer, save_tokenizer, train_tokenizer
+from distill.training.data import load_examples
 from distill_helpers import tiny_cfg, write_jsonl
 from planning_eval import SYSTEM_MESSAGE
 
@@ -97,7 +97,7 @@ def test_saved_template_is_what_transformers_renders(tmp_path, tok):
 
 
 def _gkd(data_dir, out, student, teacher, **data_or_model):
-    from distill.trainer import train
+    from distill.training.trainer import train
 
     cfg = tiny_cfg("gkd", data_dir, out, model=student, teacher=teacher, steps=1)
     model = {k: v for k, v in data_or_model.items() if k in ("adopt_teacher_template",)}

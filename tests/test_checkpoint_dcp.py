@@ -1,4 +1,4 @@
-"""The checkpoint layout of distill.checkpoint: the resume state through torch.distributed.checkpoint
+"""The checkpoint layout of distill.training.checkpoint: the resume state through torch.distributed.checkpoint
 (each rank its own shards and RNG), the HF model directory written once per step in the chosen
 dtype, checkpoint.json, the old layout, and a resume on another world size (gloo on CPU).
 
@@ -40,7 +40,7 @@ def _max_diff(a_dir, b_dir):
 
 # ---- RNG ---------------------------------------------------------------------------------------
 def test_rng_states_round_trip_through_a_weights_only_file(tmp_path):
-    from distill.checkpoint import _load_state, rng_state, set_rng_state
+    from distill.training.checkpoint import _load_state, rng_state, set_rng_state
 
     torch.manual_seed(3)
     random.seed(4)
@@ -58,7 +58,7 @@ def test_rng_states_round_trip_through_a_weights_only_file(tmp_path):
 def test_cuda_rng_is_restored_only_for_the_devices_present(monkeypatch):
     """A state saved with 3 CUDA devices, restored where the process has 1 (faked on CPU): device 0
     restored, 1 and 2 skipped, no error; the old layout's list form the same; no CUDA: none."""
-    from distill.checkpoint import rng_state, set_rng_state
+    from distill.training.checkpoint import rng_state, set_rng_state
 
     calls = []
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
@@ -80,7 +80,7 @@ def test_cuda_rng_is_restored_only_for_the_devices_present(monkeypatch):
 
 
 def test_rng_state_never_initialises_cuda(monkeypatch):
-    from distill.checkpoint import rng_state
+    from distill.training.checkpoint import rng_state
 
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
     monkeypatch.setattr(torch.cuda, "is_initialized", lambda: False)
@@ -95,9 +95,9 @@ def test_layout_and_one_write_per_step(tmp_path, monkeypatch, fixture_data_dir):
     import torch.distributed.checkpoint as dcp
     from transformers import AutoModelForCausalLM
 
-    import distill.checkpoint_io as cio
-    from distill.checkpoint import _load_state, latest_checkpoint
-    from distill.trainer import train
+    import distill.qwen3.hf_io as cio
+    from distill.training.checkpoint import _load_state, latest_checkpoint
+    from distill.training.trainer import train
 
     writes = {"hf": [], "dcp": []}
     real_hf, real_dcp = cio.save_hf_checkpoint, dcp.save
@@ -143,7 +143,7 @@ def test_checkpoint_dtype_bfloat16_keeps_fp32_masters_for_resume(tmp_path, fixtu
     resume from it continues the fp32 run exactly (the weights come from the resume state)."""
     from transformers import AutoModelForCausalLM
 
-    from distill.trainer import train
+    from distill.training.trainer import train
 
     ref = train(_cfg(fixture_data_dir, str(tmp_path / "ref"), steps=3, every=1, dtype="bfloat16"))
     step1 = tmp_path / "ref" / "step_1"
@@ -162,7 +162,7 @@ def test_checkpoint_dtype_bfloat16_keeps_fp32_masters_for_resume(tmp_path, fixtu
 
 
 def test_export_dtype_source(tmp_path, sft_teacher_dir):
-    from distill.checkpoint import export_dtype
+    from distill.training.checkpoint import export_dtype
 
     assert export_dtype("source", "tiny-student") == torch.float32  # the model presets declare float32
     assert export_dtype("bfloat16", "tiny-student") == torch.bfloat16
@@ -177,8 +177,8 @@ def test_export_dtype_source(tmp_path, sft_teacher_dir):
 
 
 def test_checkpoint_config_fields_are_validated():
-    from distill.config import apply_overrides
-    from distill.presets import tiny
+    from distill.training.config import apply_overrides
+    from distill.training.presets import tiny
 
     with pytest.raises(ValueError, match=r"checkpoint.dtype must be one of"):
         apply_overrides(tiny(), ["--checkpoint.dtype=fp8"])
@@ -192,7 +192,7 @@ def test_process_group_timeout_comes_from_the_config(monkeypatch):
 
     import torch.distributed as dist
 
-    from distill import distributed as dd
+    from distill.training import distributed as dd
 
     seen = {}
     monkeypatch.setenv("WORLD_SIZE", "2")
@@ -205,7 +205,7 @@ def test_process_group_timeout_comes_from_the_config(monkeypatch):
 
 
 def test_a_checkpoint_of_another_layout_version_is_refused(tmp_path, sft_run_result):
-    from distill.checkpoint import latest_checkpoint
+    from distill.training.checkpoint import latest_checkpoint
 
     run = tmp_path / "run"
     shutil.copytree(os.path.join(sft_run_result.out, "step_2"), run / "step_2")
@@ -219,8 +219,8 @@ def test_a_checkpoint_of_another_layout_version_is_refused(tmp_path, sft_run_res
 
 
 def test_a_checkpoint_without_resume_state_is_named(tmp_path, fixture_data_dir):
-    from distill.checkpoint import latest_checkpoint
-    from distill.trainer import train
+    from distill.training.checkpoint import latest_checkpoint
+    from distill.training.trainer import train
 
     cfg = _cfg(fixture_data_dir, str(tmp_path / "run"), steps=1, every=1)
     cfg = dataclasses.replace(cfg, checkpoint=dataclasses.replace(cfg.checkpoint, save_state=False))
@@ -236,9 +236,9 @@ def test_a_checkpoint_of_the_old_layout_still_resumes(tmp_path, capsys, fixture_
     """Layout 1 (one trainer_state.pt: full FQN-keyed optimizer, scheduler, rank 0's RNG, no
     checkpoint.json), built from a step_2 of the new layout: the resume continues the run exactly,
     says that it read the old layout, and writes its own checkpoints in the new one."""
-    from distill import distributed as dd
-    from distill.checkpoint import latest_checkpoint, rng_state
-    from distill.trainer import setup, train
+    from distill.training import distributed as dd
+    from distill.training.checkpoint import latest_checkpoint, rng_state
+    from distill.training.trainer import setup, train
 
     ref = train(_cfg(fixture_data_dir, str(tmp_path / "ref")))
     run = setup(_cfg(fixture_data_dir, str(tmp_path / "scratch")), resume=str(tmp_path / "ref" / "step_2"))
@@ -265,10 +265,10 @@ def _rank_rng_check(out, teacher):
     Then a write that fails on rank 0 only: both ranks raise (no hang), no directory is left."""
     import torch.distributed as dist
 
-    from distill import distributed as dd
-    from distill.checkpoint import load_resume_state, save_training_checkpoint
-    from distill.model import CausalLM
-    from distill.tokenizer import load_tokenizer
+    from distill.qwen3.model import CausalLM
+    from distill.qwen3.tokenizer import load_tokenizer
+    from distill.training import distributed as dd
+    from distill.training.checkpoint import load_resume_state, save_training_checkpoint
 
     d = dd.setup("cpu")
     tok = load_tokenizer(teacher)
@@ -286,7 +286,7 @@ def _rank_rng_check(out, teacher):
     load_resume_state(ckpt, model=model, optim=optim, sched=sched, d=d)
     got = torch.rand(3).tolist() + [random.random()]
     # a full disk on rank 0 while it writes the safetensors: every rank raises, nothing is left
-    import distill.checkpoint_io as cio
+    import distill.qwen3.hf_io as cio
 
     real = cio.save_hf_checkpoint
     if d.rank == 0:
@@ -307,16 +307,16 @@ def _rank_rng_check(out, teacher):
 
 
 def worker(out, data, teacher, one_process_ckpt):
-    import torch.distributed as dist
 
-    from distill.trainer import train
+    from distill.training import distributed as dd
+    from distill.training.trainer import train
 
     _rank_rng_check(out, teacher)
     train(_cfg(data, os.path.join(out, "two"), micro_batch_size=1))  # uninterrupted, 2 ranks
     train(_cfg(data, os.path.join(out, "two_resumed"), micro_batch_size=1),
           resume=os.path.join(out, "two", "step_2"))  # 2 ranks -> 2 ranks
     train(_cfg(data, os.path.join(out, "from_one"), micro_batch_size=1), resume=one_process_ckpt)  # 1 -> 2
-    dist.destroy_process_group()
+    dd.teardown()  # FSDP modules freed before their process group
 
 
 @pytest.mark.slow
@@ -324,7 +324,7 @@ def test_resume_on_another_world_size_equals_the_uninterrupted_run(tmp_path, fix
     """1 process -> 2 ranks and 2 ranks -> 1 process (and 2 -> 2): the resumed runs' losses and
     step_4 parameters equal the uninterrupted one-process run's within D1's tolerance; each rank's
     RNG comes back from its own file."""
-    from distill.trainer import train
+    from distill.training.trainer import train
 
     data = fixture_data_dir
     one = str(tmp_path / "one")

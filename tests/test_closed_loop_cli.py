@@ -1,4 +1,4 @@
-"""``eval.py closed-loop`` and the model planner (distill.closed_loop) on a tiny checkpoint."""
+"""``eval.py closed-loop`` and the model planner (distill.evaluation.closed_loop) on a tiny checkpoint."""
 import json
 
 import pytest
@@ -30,7 +30,7 @@ def test_closed_loop_cli_bad_input(tmp_path, argv, match):
 
 
 def test_model_planner_drives_and_batches_like_one_episode_at_a_time(tmp_path, sft_teacher_dir):
-    from distill.closed_loop import ModelPlanner, closed_loop
+    from distill.evaluation.closed_loop import ModelPlanner, closed_loop
 
     planner = ModelPlanner(sft_teacher_dir, max_new_tokens=24, batch_size=4)
     msgs = [prompt_messages(episode_first_frame(ep)) for ep in generate_episodes(3, 1, duration=2.0)]

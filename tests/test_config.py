@@ -1,11 +1,11 @@
-"""distill.config / distill.presets: typed overrides, JSON round trip, presets, batch layout."""
+"""distill.training.config / distill.training.presets: typed overrides, JSON round trip, presets, batch layout."""
 import dataclasses
 import json
 
 import pytest
 
-from distill.config import apply_overrides, config_diff, format_config, from_dict, to_dict
-from distill.presets import build_preset, model_preset, paper_gkd, paper_rl, paper_teacher_sft, tiny
+from distill.training.config import apply_overrides, config_diff, format_config, from_dict, to_dict
+from distill.training.presets import build_preset, model_preset, paper_gkd, paper_rl, paper_teacher_sft, tiny
 
 
 def test_overrides_are_typed():
@@ -89,8 +89,8 @@ def test_model_presets():
 
 
 def test_one_table_of_methods():
-    from distill.config import METHODS as CONFIG_METHODS
-    from distill.methods import METHODS, method
+    from distill.training.config import METHODS as CONFIG_METHODS
+    from distill.training.methods import METHODS, method
 
     assert tuple(METHODS) == CONFIG_METHODS
     assert {m.name: (m.needs_teacher, m.on_policy) for m in METHODS.values()} == {
@@ -102,7 +102,7 @@ def test_one_table_of_methods():
 def test_every_field_has_a_docstring_and_choices_come_from_the_type():
     import dataclasses
 
-    from distill.config import RunConfig, apply_overrides, describe, field_docs
+    from distill.training.config import RunConfig, apply_overrides, describe, field_docs
 
     root = RunConfig()
     sections = [RunConfig] + [type(getattr(root, f.name)) for f in dataclasses.fields(RunConfig)
@@ -121,7 +121,7 @@ def test_every_field_has_a_docstring_and_choices_come_from_the_type():
 
 
 def test_sampling_cuda_graph_is_auto_by_default_and_typed():
-    from distill.config import SamplingConfig, field_docs
+    from distill.training.config import SamplingConfig, field_docs
 
     assert SamplingConfig().cuda_graph is None and "cuda_graph" in field_docs(SamplingConfig)
     cfg = tiny("gkd")

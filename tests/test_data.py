@@ -1,12 +1,12 @@
-"""distill.data: rendering by the chat template, answer-only labels, limits, collation."""
+"""distill.training.data: rendering by the chat template, answer-only labels, limits, collation."""
 import copy
 import json
 
 import pytest
 import torch
 
-from distill.data import collate, load_examples, read_messages
-from distill.tokenizer import train_tokenizer
+from distill.qwen3.tokenizer import train_tokenizer
+from distill.training.data import collate, load_examples, read_messages
 from distill_helpers import HAND_WRITTEN, write_jsonl
 
 
@@ -18,7 +18,7 @@ def tok():
 @pytest.mark.parametrize("template,generation_prompt", [("qwen3_nothink", "<|im_start|>assistant\n"),
                                                         ("qwen3", "<|im_start|>assistant\n<think>\n\n</think>\n\n")])
 def test_labels_cover_the_assistant_turn(tmp_path, tok, template, generation_prompt):
-    from distill.chat import set_chat_template
+    from distill.qwen3.chat import set_chat_template
 
     tok = set_chat_template(copy.deepcopy(tok), template)
     path = write_jsonl(str(tmp_path / "train.json"), HAND_WRITTEN)

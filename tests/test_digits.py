@@ -1,4 +1,4 @@
-"""distill.digits: each trajectory digit's teacher-forced loss, attributed by character."""
+"""distill.evaluation.digits: each trajectory digit's teacher-forced loss, attributed by character."""
 import math
 import os
 
@@ -6,7 +6,7 @@ from distill_helpers import reference_nll
 
 
 def test_char_classes_name_waypoint_coordinate_and_digit():
-    from distill.digits import _char_classes
+    from distill.evaluation.digits import _char_classes
 
     answer = "Thoughts: 1.5 m\nTrajectory:\n[(-0.01,6.16), (12.40,-3.05)]"
     cls = _char_classes(answer)
@@ -21,10 +21,10 @@ def test_char_classes_name_waypoint_coordinate_and_digit():
 
 
 def test_digit_losses_split_the_answer_loss_exactly(fixture_data_dir, sft_teacher_dir):
-    from distill.data import load_examples
-    from distill.digits import digit_losses, main
-    from distill.model import CausalLM
-    from distill.tokenizer import load_tokenizer
+    from distill.evaluation.digits import digit_losses, main
+    from distill.qwen3.model import CausalLM
+    from distill.qwen3.tokenizer import load_tokenizer
+    from distill.training.data import load_examples
 
     ckpt, data = sft_teacher_dir, fixture_data_dir
     model, tok = CausalLM.from_pretrained(ckpt).eval(), load_tokenizer(ckpt)
@@ -45,11 +45,11 @@ def test_digit_losses_split_the_answer_loss_exactly(fixture_data_dir, sft_teache
 def test_decimal_tokens_count_as_one_fraction_each(fixture_data_dir):
     """With ``numbers="decimal"`` a token such as ``.74`` is one ``fraction`` of one coordinate, an
     integer token such as ``12`` one ``int``; the split still adds up to the answer's NLL."""
-    from distill.data import load_examples
-    from distill.digits import KINDS, _token_class, digit_losses
-    from distill.model import CausalLM
-    from distill.presets import model_preset
-    from distill.tokenizer import model_vocab_size, train_tokenizer
+    from distill.evaluation.digits import KINDS, _token_class, digit_losses
+    from distill.qwen3.model import CausalLM
+    from distill.qwen3.tokenizer import model_vocab_size, train_tokenizer
+    from distill.training.data import load_examples
+    from distill.training.presets import model_preset
     from planning_eval import load_messages
 
     data = fixture_data_dir

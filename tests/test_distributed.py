@@ -44,9 +44,9 @@ def count_rollout_all_gathers(max_new_tokens: int) -> tuple[int, int]:
     import torch.distributed as dist
 
     import rollout
-    from distill import distributed as dd
-    from distill.model import CausalLM
-    from distill.presets import model_preset
+    from distill.qwen3.model import CausalLM
+    from distill.training import distributed as dd
+    from distill.training.presets import model_preset
 
     model = dd.shard_model(CausalLM(model_preset("tiny-student", 256), seed=0))
     copy = CausalLM(model.config)
@@ -75,7 +75,8 @@ def count_rollout_all_gathers(max_new_tokens: int) -> tuple[int, int]:
 def worker(out, data, teacher):
     import torch.distributed as dist
 
-    from distill.trainer import train
+    from distill.training import distributed as dd
+    from distill.training.trainer import train
 
     for method in METHODS:
         train(d1_cfg(method, data, os.path.join(out, method), teacher))
@@ -87,14 +88,14 @@ def worker(out, data, teacher):
     if dist.get_rank() == 0:
         with open(os.path.join(out, "d2.json"), "w") as f:
             json.dump(counts, f)
-    dist.destroy_process_group()
+    dd.teardown()  # FSDP modules freed before their process group
 
 
 @pytest.mark.slow
 def test_two_ranks_equal_one_process_and_one_gather_per_unit(tmp_path, fixture_data_dir, sft_teacher_dir):
     from safetensors.torch import load_file
 
-    from distill.trainer import train
+    from distill.training.trainer import train
 
     data, teacher = fixture_data_dir, sft_teacher_dir
     out2 = str(tmp_path / "two_ranks")
@@ -126,7 +127,7 @@ def test_two_ranks_equal_one_process_and_one_gather_per_unit(tmp_path, fixture_d
             hist2 = [json.loads(line) for line in f]
         assert [round(r["loss"], 5) for r in hist] == [round(r["loss"], 5) for r in hist2]
         assert [r["on_policy"] for r in hist] == [r["on_policy"] for r in hist2]
-        # the resume state of the 2-rank run: each rank's DCP shard and RNG file (distill.checkpoint)
+        # the resume state of the 2-rank run: each rank's DCP shard and RNG file (distill.training.checkpoint)
         ckpt = os.path.join(out2, run2, "step_3")
         with open(os.path.join(ckpt, "checkpoint.json")) as f:
             assert json.load(f)["world_size"] == 2

@@ -137,7 +137,7 @@ def test_project_imports_without_shapely(tmp_path):
     without it."""
     code = ("import sys; sys.modules['shapely'] = None\n"
             "import planning_eval, planning_eval.metrics, planning_eval.closed_loop, planning_eval.collision\n"
-            "import distill.pipeline, distill.report, distill.trainer, eval\n"
+            "import distill.experiment.pipeline, distill.experiment.report, distill.training.trainer, eval\n"
             "assert sys.modules['shapely'] is None\n")
     p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr[-3000:]

@@ -7,10 +7,10 @@ import pytest
 import torch
 
 import rollout
-from distill.checkpoint import generation_config, save_checkpoint, with_stop_ids
-from distill.model import CausalLM
-from distill.presets import tiny
-from distill.tokenizer import eos_token_ids, model_vocab_size, pad_token_id, train_tokenizer
+from distill.qwen3.model import CausalLM
+from distill.qwen3.tokenizer import eos_token_ids, model_vocab_size, pad_token_id, train_tokenizer
+from distill.training.checkpoint import generation_config, save_checkpoint, with_stop_ids
+from distill.training.presets import tiny
 from distill_helpers import HAND_WRITTEN, tiny_qwen3_config
 
 transformers = pytest.importorskip("transformers")

@@ -7,8 +7,11 @@ included:
     ``planning_eval`` imports neither torch nor ``losses`` (it is numpy only);
   * no package file imports the entry points ``train`` / ``eval``, and those two do not import
     each other;
-and for the imports that run when a module is imported (module level: not inside a function, not
-under ``if TYPE_CHECKING:``): no import cycle among the ``distill`` modules.
+  * inside ``distill``, the sub-packages are layers: ``qwen3`` < ``training`` < ``evaluation`` <
+    ``experiment``; a module imports its own layer and those below, never one above;
+  * no import cycle among the ``distill`` modules, counting every import that can run (function-level
+    ones included; only those under ``if TYPE_CHECKING:`` are left out): no two modules import
+    each other, directly or around a loop.
 
 Relative imports are resolved against the file's package; ``from pkg import name`` counts as an
 import of ``pkg.name`` when that is a module of the repository, else of ``pkg``.
@@ -36,6 +39,8 @@ FORBIDDEN = {
     "eval": {"train"},
 }
 ALLOWED_ONLY = {"losses": set(sys.stdlib_module_names) | {"torch", "losses"}}
+# distill's sub-packages, lowest first: each imports only its own layer and those below.
+LAYERS = ("qwen3", "training", "evaluation", "experiment")
 
 
 @dataclass(frozen=True)
@@ -44,6 +49,7 @@ class Import:
     target: str  # absolute dotted name imported, e.g. "planning_eval.baselines"
     where: str  # "planning_eval/commands.py:19"
     module_level: bool  # runs when the importing module is imported
+    type_checking: bool = False  # under ``if TYPE_CHECKING:``: never runs
 
 
 def module_name(root: Path, path: Path) -> str:
@@ -73,13 +79,13 @@ def file_imports(root: Path, path: Path) -> list[Import]:
     rel = path.relative_to(root)
     out: list[Import] = []
 
-    def add(target: str, node: ast.stmt, module_level: bool) -> None:
-        out.append(Import(source, target, f"{rel}:{node.lineno}", module_level))
+    def add(target: str, node: ast.stmt, module_level: bool, type_checking: bool) -> None:
+        out.append(Import(source, target, f"{rel}:{node.lineno}", module_level, type_checking))
 
-    def visit(node: ast.AST, module_level: bool) -> None:
+    def visit(node: ast.AST, module_level: bool, type_checking: bool = False) -> None:
         if isinstance(node, ast.Import):
             for alias in node.names:
-                add(alias.name, node, module_level)
+                add(alias.name, node, module_level, type_checking)
         elif isinstance(node, ast.ImportFrom):
             if node.level:
                 parts = package.split(".") if package else []
@@ -90,18 +96,18 @@ def file_imports(root: Path, path: Path) -> list[Import]:
                 base = node.module
             for alias in node.names:
                 sub = f"{base}.{alias.name}"
-                add(sub if alias.name != "*" and is_module(root, sub) else base, node, module_level)
+                add(sub if alias.name != "*" and is_module(root, sub) else base, node, module_level, type_checking)
         elif isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)):
             for child in ast.iter_child_nodes(node):
-                visit(child, False)
+                visit(child, False, type_checking)
         elif isinstance(node, ast.If) and _type_checking(node.test):
             for child in node.body:
-                visit(child, False)
+                visit(child, False, True)
             for child in node.orelse:
-                visit(child, module_level)
+                visit(child, module_level, type_checking)
         else:
             for child in ast.iter_child_nodes(node):
-                visit(child, module_level)
+                visit(child, module_level, type_checking)
 
     visit(ast.parse(path.read_text(encoding="utf-8"), filename=str(path)), True)
     return out
@@ -122,11 +128,29 @@ def direction_violations(imports: list[Import]) -> list[str]:
     return bad
 
 
-def module_level_cycles(imports: list[Import], package: str) -> list[list[str]]:
-    """Cycles (each as a closed path of modules) in the module-level import graph of ``package``."""
+def layer_violations(imports: list[Import], layers: tuple[str, ...] = LAYERS) -> list[str]:
+    """Imports inside ``distill`` that point from a sub-package to one above it in ``layers``."""
+    def layer(dotted: str) -> int | None:
+        parts = dotted.split(".")
+        return layers.index(parts[1]) if len(parts) > 1 and parts[1] in layers else None
+
+    bad = []
+    for imp in imports:
+        if imp.source.split(".")[0] != "distill" or imp.target.split(".")[0] != "distill":
+            continue
+        here, there = layer(imp.source), layer(imp.target)
+        if there is not None and (here is None or there > here):
+            bad.append(f"{imp.where}: {imp.source} imports {imp.target}, a layer above it")
+    return bad
+
+
+def import_cycles(imports: list[Import], package: str, module_level_only: bool = False) -> list[list[str]]:
+    """Cycles (each as a closed path of modules) in the import graph of ``package``: every import
+    that can run (function-level included, TYPE_CHECKING left out), or the module-level ones only."""
     graph: dict[str, set[str]] = {}
     for imp in imports:
-        if imp.module_level and imp.source.split(".")[0] == package and imp.target.split(".")[0] == package:
+        counted = imp.module_level if module_level_only else not imp.type_checking
+        if counted and imp.source.split(".")[0] == package and imp.target.split(".")[0] == package:
             if imp.target != imp.source:
                 graph.setdefault(imp.source, set()).add(imp.target)
     cycles, state = [], {}  # state: 1 = on the current path, 2 = done
@@ -151,7 +175,7 @@ def module_level_cycles(imports: list[Import], package: str) -> list[list[str]]:
 def _where(imports: list[Import], cycle: list[str]) -> str:
     hops = []
     for a, b in zip(cycle, cycle[1:]):
-        at = next(i.where for i in imports if i.module_level and i.source == a and i.target == b)
+        at = next(i.where for i in imports if not i.type_checking and i.source == a and i.target == b)
         hops.append(f"{a} -> {b} ({at})")
     return "; ".join(hops)
 
@@ -171,17 +195,27 @@ def test_import_direction(repo_imports):
     assert direction_violations(repo_imports) == []
 
 
-def test_no_module_level_import_cycle_in_distill(repo_imports):
-    cycles = module_level_cycles(repo_imports, "distill")
+def test_distill_layers_import_downwards_only(repo_imports):
+    assert layer_violations(repo_imports) == []
+
+
+def test_every_distill_module_lies_in_a_layer():
+    loose = sorted(p.relative_to(ROOT).as_posix() for p in (ROOT / "distill").glob("*.py") if p.name != "__init__.py")
+    assert loose == []
+    assert sorted(p.name for p in (ROOT / "distill").iterdir() if (p / "__init__.py").is_file()) == sorted(LAYERS)
+
+
+def test_no_import_cycle_in_distill(repo_imports):
+    cycles = import_cycles(repo_imports, "distill")
     assert not cycles, "\n".join(_where(repo_imports, c) for c in cycles)
 
 
 def test_model_and_checkpoint_io_import_one_way(repo_imports):
     edges = {(i.source, i.target) for i in repo_imports if i.source.startswith("distill.")}
-    assert ("distill.model", "distill.checkpoint_io") in edges
-    assert ("distill.checkpoint_io", "distill.qwen3_config") in edges
-    assert not any(s == "distill.checkpoint_io" and t == "distill.model" for s, t in edges)
-    assert not any(s == "distill.qwen3_config" and t.startswith("distill") for s, t in edges)
+    assert ("distill.qwen3.model", "distill.qwen3.hf_io") in edges
+    assert ("distill.qwen3.hf_io", "distill.qwen3.config") in edges
+    assert not any(s == "distill.qwen3.hf_io" and t == "distill.qwen3.model" for s, t in edges)
+    assert not any(s == "distill.qwen3.config" and t.startswith("distill") for s, t in edges)
 
 
 # ---- the checker itself, on a made-up tree ----------------------------------------------------
@@ -210,5 +244,26 @@ def test_checker_finds_violations_and_cycles(tmp_path):
         "losses/a.py:5: losses imports numpy (only torch and the standard library)",
         "planning_eval/x.py:2: planning_eval imports torch",
         "rollout/r.py:1: rollout imports planning_eval.x"]
-    assert module_level_cycles(imports, "distill") == [["distill.a", "distill.b", "distill.c", "distill.a"]]
-    assert module_level_cycles(imports, "losses") == [["losses.a", "losses.b", "losses.a"]]
+    assert import_cycles(imports, "distill") == [["distill.a", "distill.b", "distill.c", "distill.a"]]
+    assert import_cycles(imports, "losses") == [["losses.a", "losses.b", "losses.a"]]
+
+
+def test_checker_follows_function_level_imports_and_layers(tmp_path):
+    for pkg in PACKAGES:
+        _write(tmp_path, f"{pkg}/__init__.py", "")
+    for layer in LAYERS:
+        _write(tmp_path, f"distill/{layer}/__init__.py", "")
+    _write(tmp_path, "distill/qwen3/m.py", "def f():\n    from distill.training import t\n")  # upward
+    _write(tmp_path, "distill/training/t.py", "from distill.qwen3 import m\n")  # down: allowed
+    _write(tmp_path, "distill/experiment/p.py", "from distill.experiment import r\n")
+    _write(tmp_path, "distill/experiment/r.py", "def g():\n    from distill.experiment.p import x\n")
+    _write(tmp_path, "distill/evaluation/e.py",
+           "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from distill.experiment import p\n")
+    imports = all_imports(tmp_path)
+    assert layer_violations(imports) == [
+        "distill/evaluation/e.py:3: distill.evaluation.e imports distill.experiment.p, a layer above it",
+        "distill/qwen3/m.py:2: distill.qwen3.m imports distill.training.t, a layer above it"]
+    assert import_cycles(imports, "distill") == [
+        ["distill.experiment.p", "distill.experiment.r", "distill.experiment.p"],
+        ["distill.qwen3.m", "distill.training.t", "distill.qwen3.m"]]
+    assert import_cycles(imports, "distill", module_level_only=True) == []

@@ -4,7 +4,7 @@ Reading rules (stated in the document's introduction):
   * Headings (``#``...) name the modules of their section: the words of the heading that start
     with a package (``losses``, ``rollout``, ``planning_eval``, ``distill``).
   * A backticked span is looked up when it starts with a package name (from the top), with the
-    placeholder ``model`` (a small ``distill.model.CausalLM``), with a capital letter, or is a
+    placeholder ``model`` (a small ``distill.qwen3.model.CausalLM``), with a capital letter, or is a
     call ``name(...)``; the last two in the section's modules, in order. Attributes are followed
     with ``getattr``; a dataclass field without a default counts as an attribute of its class.
   * ``python -m MODULE ...`` must import; a span whose first word ends in ``.py`` names a file of
@@ -37,7 +37,7 @@ _FIELD = object()  # a dataclass field reached as a class attribute
 
 
 def _tiny_model():
-    from distill.model import CausalLM
+    from distill.qwen3.model import CausalLM
     from distill_helpers import tiny_qwen3_config
 
     return CausalLM(tiny_qwen3_config(), seed=0)

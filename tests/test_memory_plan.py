@@ -1,7 +1,7 @@
-"""The memory plan of the dry run (distill/dryrun.py) against a measurement of the real training step.
+"""The memory plan of the dry run (distill/training/dryrun.py) against a measurement of the real training step.
 
 One process (world size 1), the plan made for the same config and the same prompt length, one
-steady-state step (the second: AdamW's moments exist) of ``distill.trainer.train_step``:
+steady-state step (the second: AdamW's moments exist) of ``distill.training.trainer.train_step``:
   * data: identical records, so every prompt has P tokens; ``sampling.max_new_tokens`` and
     ``data.max_answer_tokens`` equal the answer's length A, and the run's EOS ids are cleared, so
     every row (sampled or the dataset's) has exactly A completion tokens: the plan's shapes are
@@ -92,7 +92,7 @@ class _Probe:
 
         import rollout
         import rollout.sampler as sampler
-        from distill.dryrun import weight_cast
+        from distill.training.dryrun import weight_cast
 
         self.activations, self.loss_rise, self.kv = [], [], []
         params = {p.untyped_storage().data_ptr() for p in run.student.parameters()}
@@ -159,8 +159,8 @@ def _uniform_data(tmp_path, n: int = 8) -> str:
 
 
 def _config(method: str, data: str, out: str, teacher, device: str, student: str | None = None):
-    from distill.data import load_examples
-    from distill.tokenizer import load_tokenizer
+    from distill.qwen3.tokenizer import load_tokenizer
+    from distill.training.data import load_examples
 
     cfg = tiny_cfg(method, data, out, teacher=teacher, model=student, steps=2)
     cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, device=device,
@@ -179,7 +179,7 @@ def _measure_step(cfg, monkeypatch, cuda: bool = False):
     """setup, one step, then the measured step: (measurement dict, run)."""
     from torch.profiler import ProfilerActivity, profile
 
-    from distill import trainer
+    from distill.training import trainer
 
     run = trainer.setup(cfg)
     run.eos = ()  # every rollout row runs to max_new_tokens = the answer length
@@ -218,7 +218,7 @@ def _close(measured: float, planned: float, what: str, tol: float = TOL) -> None
 # ---- the constants -------------------------------------------------------------------------------
 @pytest.mark.parametrize("precision", ["fp32", "bf16", "autocast"])
 def test_activation_constants_are_a_measurement(precision):
-    from distill.dryrun import ACTIVATION_BYTES, measure_activations
+    from distill.training.dryrun import ACTIVATION_BYTES, measure_activations
 
     per_block, outside = measure_activations("tiny-student", precision)
     assert per_block == pytest.approx(ACTIVATION_BYTES[precision][0], rel=0.01)
@@ -233,7 +233,7 @@ def test_fused_kernel_buffers_are_a_measurement(dtype):
     from torch.profiler import ProfilerActivity, profile
 
     import losses
-    from distill.dryrun import FUSED_KERNEL_BUFFERS
+    from distill.training.dryrun import FUSED_KERNEL_BUFFERS
 
     V, H, K, N, C = 2048, 32, 48, 256, 128
     g = torch.Generator().manual_seed(0)
@@ -259,7 +259,7 @@ def test_fused_kernel_buffers_are_a_measurement(dtype):
 # ---- the plan against the step -------------------------------------------------------------------
 @pytest.mark.parametrize("method, checkpointing", [("sft", False), ("gkd", False), ("rl", False), ("sft", True)])
 def test_plan_matches_a_measured_cpu_step(method, checkpointing, tmp_path, sft_teacher_dir, monkeypatch):
-    from distill.dryrun import estimate
+    from distill.training.dryrun import estimate
 
     data = _uniform_data(tmp_path)
     teacher = None if method == "sft" else sft_teacher_dir
@@ -267,7 +267,7 @@ def test_plan_matches_a_measured_cpu_step(method, checkpointing, tmp_path, sft_t
                      student="tiny-student" if method == "sft" else None)
     cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, gradient_checkpointing=checkpointing))
     if method == "sft":  # the answer length of the run's own tokenizer (trained in setup)
-        from distill import trainer
+        from distill.training import trainer
 
         probe_run = trainer.setup(dataclasses.replace(cfg, out=str(tmp_path / "probe")))
         answer = len(probe_run.examples[0].answer_ids)
@@ -299,8 +299,8 @@ def test_plan_matches_a_measured_cpu_step(method, checkpointing, tmp_path, sft_t
 
 def _small_student_dir(tmp_path, teacher_dir: str) -> str:
     """A ~100 M parameter student with the Qwen3-1.7B shape ratios and the teacher's tokenizer."""
-    from distill.model import CausalLM, Qwen3Config
-    from distill.tokenizer import load_tokenizer, save_tokenizer
+    from distill.qwen3.model import CausalLM, Qwen3Config
+    from distill.qwen3.tokenizer import load_tokenizer, save_tokenizer
 
     teacher_cfg = json.loads(open(os.path.join(teacher_dir, "config.json")).read())
     config = Qwen3Config(vocab_size=teacher_cfg["vocab_size"], hidden_size=1024, intermediate_size=3072,
@@ -317,7 +317,7 @@ def _small_student_dir(tmp_path, teacher_dir: str) -> str:
 def test_plan_matches_max_memory_allocated_on_a_gpu(method, tmp_path, sft_teacher_dir, monkeypatch):
     """One GPU (autocast regime): the plan less the CUDA context against torch.cuda.max_memory_allocated."""
     import rollout
-    from distill.dryrun import estimate
+    from distill.training.dryrun import estimate
 
     data = _uniform_data(tmp_path)
     student = _small_student_dir(tmp_path, sft_teacher_dir)

@@ -1,4 +1,4 @@
-"""distill.model.CausalLM against transformers' Qwen3ForCausalLM (same weights, both I/O directions)."""
+"""distill.qwen3.model.CausalLM against transformers' Qwen3ForCausalLM (same weights, both I/O directions)."""
 import json
 import os
 
@@ -6,7 +6,7 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-from distill.model import CausalLM, Qwen3Config
+from distill.qwen3.model import CausalLM, Qwen3Config
 from distill_helpers import tiny_qwen3_config
 
 transformers = pytest.importorskip("transformers")

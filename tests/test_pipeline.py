@@ -1,4 +1,4 @@
-"""distill.pipeline (the main job) on the smoke recipe, and the paper-scale dry run."""
+"""distill.experiment.pipeline (the main job) on the smoke recipe, and the paper-scale dry run."""
 import json
 
 import pytest
@@ -6,7 +6,7 @@ import pytest
 
 @pytest.fixture(scope="module")
 def smoke_run(tmp_path_factory):
-    from distill.pipeline import RECIPES, run_pipeline
+    from distill.experiment.pipeline import RECIPES, run_pipeline
 
     out = tmp_path_factory.mktemp("smoke")
     logs = []
@@ -16,7 +16,7 @@ def smoke_run(tmp_path_factory):
 
 @pytest.mark.slow
 def test_smoke_recipe_runs_every_stage_and_reports_every_row(smoke_run):
-    from distill.pipeline import RECIPES, ROW_NAMES, STUDENT_ROWS, stage_graph
+    from distill.experiment.pipeline import RECIPES, ROW_NAMES, STUDENT_ROWS, stage_graph
 
     out, report, logs = smoke_run
     recipe = RECIPES["smoke"]
@@ -95,8 +95,8 @@ def test_smoke_recipe_runs_every_stage_and_reports_every_row(smoke_run):
     assert "numbers cut as `decimal`" in md and "Chat template `qwen3_nothink`" in md
     assert "2 student seed(s) [0, 1], 1 teacher seed(s) [0] (the teacher row is a single seed)" in md
     # the teacher's template travels into every student checkpoint; config.json carries the stop ids
-    from distill.chat import template_kind
-    from distill.tokenizer import load_tokenizer
+    from distill.qwen3.chat import template_kind
+    from distill.qwen3.tokenizer import load_tokenizer
 
     teacher_template = load_tokenizer(out / "teacher" / "t0" / "epoch_1").chat_template
     for run in ("teacher/t0", "student_init/s1", "gkd/s0", "rl/s1", "sft_student/s0"):
@@ -123,7 +123,7 @@ def test_smoke_recipe_runs_every_stage_and_reports_every_row(smoke_run):
 
 @pytest.mark.slow
 def test_second_invocation_reuses_finished_stages(smoke_run):
-    from distill.pipeline import RECIPES, run_pipeline, stage_graph
+    from distill.experiment.pipeline import RECIPES, run_pipeline, stage_graph
 
     out, report, _ = smoke_run
     logs = []
@@ -140,7 +140,7 @@ def test_changed_controls_rerun_their_scoring_only(smoke_run, tmp_path):
     import dataclasses
     import shutil
 
-    from distill.pipeline import RECIPES, run_pipeline
+    from distill.experiment.pipeline import RECIPES, run_pipeline
 
     out = tmp_path / "smoke"
     shutil.copytree(smoke_run[0], out)
@@ -159,7 +159,7 @@ def test_a_folder_of_another_recipe_is_refused(smoke_run):
     """A stage is reused only by a recipe that agrees on the fields it depends on."""
     import dataclasses
 
-    from distill.pipeline import RECIPES, run_pipeline
+    from distill.experiment.pipeline import RECIPES, run_pipeline
 
     out, _, _ = smoke_run
     other = dataclasses.replace(RECIPES["smoke"], name="mini", num_train=2000)
@@ -176,7 +176,7 @@ def test_a_folder_of_another_recipe_is_refused(smoke_run):
 def test_stage_time_is_the_sum_of_its_attempts(tmp_path, monkeypatch):
     import time
 
-    from distill import pipeline
+    from distill.experiment import pipeline
 
     monkeypatch.setattr(pipeline, "HEARTBEAT_SECONDS", 0.02)
     recipe = pipeline.RECIPES["smoke"]
@@ -198,7 +198,7 @@ def test_stage_time_is_the_sum_of_its_attempts(tmp_path, monkeypatch):
 def test_a_stage_runs_again_when_its_dependencies_changed(tmp_path):
     """A marker records digests of its dependencies' results: the same outputs (their timing aside)
     reuse it; a changed, new or dropped dependency runs the stage again (and says which)."""
-    from distill import pipeline
+    from distill.experiment import pipeline
 
     recipe, logs, calls = pipeline.RECIPES["smoke"], [], []
 
@@ -229,7 +229,7 @@ def test_a_stage_runs_again_when_its_dependencies_changed(tmp_path):
 
 
 def test_stop_after_and_unknown_stage(tmp_path):
-    from distill.pipeline import RECIPES, run_pipeline
+    from distill.experiment.pipeline import RECIPES, run_pipeline
 
     stages = run_pipeline(RECIPES["smoke"], tmp_path, log=lambda s: None, stop_after="data")
     assert set(stages) == {"data"} and (tmp_path / "data" / "train.json").is_file()
@@ -241,7 +241,7 @@ def test_teacher_seeds_flag(tmp_path, capsys):
     """--teacher-seeds reaches the recipe a run records; a malformed list is an error naming the flag."""
     import json
 
-    from distill import pipeline
+    from distill.experiment import pipeline
 
     pipeline.main(["--recipe", "smoke", "--out", str(tmp_path), "--stop-after", "data", "--teacher-seeds", "0,3"])
     assert json.loads((tmp_path / "stages" / "recipe.json").read_text())["teacher_seeds"] == [0, 3]
@@ -253,7 +253,7 @@ def test_teacher_seeds_flag(tmp_path, capsys):
 def test_recipe_seeds_are_checked():
     import dataclasses
 
-    from distill.pipeline import RECIPES
+    from distill.experiment.pipeline import RECIPES
 
     for bad in ((), (0, 0), (-1,)):
         with pytest.raises(ValueError, match="student_seeds must be distinct integers"):
@@ -263,7 +263,7 @@ def test_recipe_seeds_are_checked():
 
 
 def test_best_learning_rate_keeps_the_shared_rate_on_a_tie():
-    from distill.pipeline import best_learning_rate
+    from distill.experiment.pipeline import best_learning_rate
 
     def swept(l2, format_errors=0.0):
         return {"best_stp3_l2_avg": l2, "best_format_error_rate": format_errors, "best": "checkpoint"}
@@ -282,7 +282,7 @@ def test_workers_run_independent_stages_in_child_processes(tmp_path):
     dependency is missing fails with the stage named."""
     import dataclasses
 
-    from distill import pipeline
+    from distill.experiment import pipeline
 
     recipe = dataclasses.replace(pipeline.RECIPES["smoke"], student_init_steps=3, teacher_epochs=1)
     (tmp_path / "stages").mkdir()
@@ -321,7 +321,7 @@ def _row(name, seed, l2, fmt=0.0, col=0.1):
 
 def test_findings_from_known_numbers():
     """The three findings and the collapse sentence on rows whose answers are known by hand."""
-    from distill.report import METRICS, aggregate, findings
+    from distill.experiment.report import METRICS, aggregate, findings
 
     rows = [_row("teacher", 0, 1.0, col=0.1), _row("constant_velocity", None, 1.1)]
     for s, (g, r, sft, start) in enumerate([(1.1, 2.0, 1.3, 2.0), (1.2, 2.2, 1.3, 2.2), (1.3, None, 1.4, 2.4)]):
@@ -361,7 +361,7 @@ def test_findings_from_known_numbers():
 
 def test_capacity_finding_with_both_long_runs():
     """The capacity control's sentence: SFT and GKD for the teacher's budget, each against the teacher."""
-    from distill.report import METRICS, aggregate, findings
+    from distill.experiment.report import METRICS, aggregate, findings
 
     rows = [_row("teacher", 0, 1.0), _row("gkd", 0, 1.6), _row("sft_student", 0, 1.8)]
     controls = {"rows": [_row("sft_long", 0, 1.5), _row("gkd_long", 0, 1.3)], "best_lr": None}
@@ -391,7 +391,7 @@ def _closed_row(name, seed, displacement, open_loop, col=0.25):
 
 def test_closed_loop_finding_needs_more_than_the_spread():
     """The closed-loop finding: a widening within the seeds' spread is reported as such and does not hold."""
-    from distill.report import CLOSED_METRICS, aggregate, findings
+    from distill.experiment.report import CLOSED_METRICS, aggregate, findings
 
     def facts(gkd_disp, sft_disp):
         rows = [_closed_row("gkd", s, d, 2.0) for s, d in enumerate(gkd_disp)]
@@ -417,7 +417,7 @@ def test_closed_loop_finding_needs_more_than_the_spread():
 
 def test_dry_run_of_the_paper_presets(capsys):
     import train as train_script
-    from distill.dryrun import PHASES
+    from distill.training.dryrun import PHASES
 
     est = train_script.main(["--method", "gkd", "--config", "paper", "--model", "qwen3-1.7b",
                              "--teacher", "qwen3-8b", "--dry-run"])
@@ -472,7 +472,7 @@ def test_dry_run_of_the_paper_presets(capsys):
 
 @pytest.mark.slow
 def test_eval_generate_and_score_cli_on_a_trained_checkpoint(smoke_run, tmp_path, capsys):
-    """``eval.py generate`` (through distill.evaluate and rollout) then ``eval.py score`` on its pickle."""
+    """``eval.py generate`` (through distill.evaluation.evaluate and rollout) then ``eval.py score`` on its pickle."""
     import pickle
 
     import torch

@@ -165,9 +165,9 @@ def test_eval_cli(tmp_path, ds, capsys):
 
 def test_generate_delegates_to_distill(monkeypatch):
     seen = {}
-    fake = types.ModuleType("distill.evaluate")
+    fake = types.ModuleType("distill.evaluation.evaluate")
     fake.main = lambda **options: seen.setdefault("options", options)
-    monkeypatch.setitem(sys.modules, "distill.evaluate", fake)
+    monkeypatch.setitem(sys.modules, "distill.evaluation.evaluate", fake)
     eval_script.main(["generate", "--checkpoint", "ck", "--data", "d", "--out", "o", "--limit", "3"])
     assert seen["options"] == {"checkpoint": "ck", "data": "d", "split": "val", "out": "o", "max_new_tokens": 512,
                                "batch_size": 16, "limit": 3, "device": None, "cuda_graph": None}

@@ -1,6 +1,6 @@
 """Bad inputs and faults of training: every case stops with a named error, loses nothing, or is
-refused before anything is written (distill.trainer, distill.run_dir, distill.checkpoint,
-distill.data, distill.config)."""
+refused before anything is written (distill.training.trainer, distill.training.run_dir, distill.training.checkpoint,
+distill.training.data, distill.training.config)."""
 import dataclasses
 import errno
 import json
@@ -38,8 +38,8 @@ def _sft(out, data, steps=2, every=None, **train):
     ("--sampling.top_p=nan", "sampling.top_p"),
 ])
 def test_config_rejects_bad_optimiser_values(override, field):
-    from distill.config import apply_overrides
-    from distill.presets import tiny
+    from distill.training.config import apply_overrides
+    from distill.training.presets import tiny
 
     with pytest.raises(ValueError, match=field.replace(".", r"\.")):
         apply_overrides(tiny("gkd"), [override])
@@ -50,8 +50,8 @@ def test_config_rejects_bad_optimiser_values(override, field):
 def test_a_non_finite_step_stops_cleanly_and_the_last_checkpoint_resumes(monkeypatch, where, tmp_path,
                                                                          fixture_data_dir, sft_run_result):
     import losses
-    from distill import distributed as dd
-    from distill.trainer import NonFiniteError, train
+    from distill.training import distributed as dd
+    from distill.training.trainer import NonFiniteError, train
 
     history, reference = sft_run_result  # tiny-teacher, 4 steps, a checkpoint every 2
     out = str(tmp_path / "nan")
@@ -89,7 +89,7 @@ def test_a_non_finite_step_stops_cleanly_and_the_last_checkpoint_resumes(monkeyp
 
 # ---- a run directory reused by accident ----------------------------------------------------------
 def test_an_out_holding_a_run_is_refused_and_overwrite_is_explicit(tmp_path, capsys, fixture_data_dir):
-    from distill.trainer import train
+    from distill.training.trainer import train
 
     out = str(tmp_path / "run")
     train(_sft(out, fixture_data_dir))
@@ -113,7 +113,7 @@ def test_an_out_holding_a_run_is_refused_and_overwrite_is_explicit(tmp_path, cap
 
 
 def test_stale_temporaries_are_removed_and_logged_and_a_moved_aside_checkpoint_restored(tmp_path, capsys):
-    from distill.run_dir import remove_stale_temporaries
+    from distill.training.run_dir import remove_stale_temporaries
 
     (tmp_path / ".step_2.tmp-abc").mkdir()
     (tmp_path / ".metrics.jsonl.tmp-x1").write_text("partial")
@@ -132,7 +132,7 @@ def test_stale_temporaries_are_removed_and_logged_and_a_moved_aside_checkpoint_r
 
 
 def test_a_torn_last_metrics_line_is_dropped_with_a_warning(tmp_path, capsys):
-    from distill.run_dir import kept_metrics_lines
+    from distill.training.run_dir import kept_metrics_lines
 
     p = tmp_path / "metrics.jsonl"
     p.write_text('{"step": 1, "loss": 2.0}\n{"step": 2, "loss": 1.5}\n{"step": 3, "lo')
@@ -144,7 +144,7 @@ def test_a_torn_last_metrics_line_is_dropped_with_a_warning(tmp_path, capsys):
 
 
 def test_resume_after_the_training_data_changed_is_refused(tmp_path, capsys, fixture_data_dir):
-    from distill.trainer import train
+    from distill.training.trainer import train
 
     data = tmp_path / "data"
     shutil.copytree(fixture_data_dir, data)
@@ -174,7 +174,7 @@ class _Payload:
 def test_a_resume_state_that_is_not_plain_data_is_refused(tmp_path, fixture_data_dir, target):
     """Each pickled file of a resume state: the rank-0 scheduler, a rank's RNG, and the old layout's
     trainer_state.pt (a checkpoint without checkpoint.json and resume/)."""
-    from distill.trainer import train
+    from distill.training.trainer import train
 
     out = str(tmp_path / "run")
     train(_sft(out, fixture_data_dir, steps=1))
@@ -193,7 +193,7 @@ def test_a_resume_state_that_is_not_plain_data_is_refused(tmp_path, fixture_data
 
 
 def test_a_truncated_safetensors_file_names_the_file(tmp_path, sft_run_result):
-    from distill.model import CausalLM
+    from distill.qwen3.model import CausalLM
 
     _, run_dir = sft_run_result
     ckpt = tmp_path / "ckpt"
@@ -206,8 +206,8 @@ def test_a_truncated_safetensors_file_names_the_file(tmp_path, sft_run_result):
 
 # ---- writing -----------------------------------------------------------------------------------
 def _model_and_tokenizer(run_dir):
-    from distill.model import CausalLM
-    from distill.tokenizer import load_tokenizer
+    from distill.qwen3.model import CausalLM
+    from distill.qwen3.tokenizer import load_tokenizer
 
     path = os.path.join(run_dir, "step_2")
     return CausalLM.from_pretrained(path), load_tokenizer(path)
@@ -216,8 +216,8 @@ def _model_and_tokenizer(run_dir):
 def test_a_full_disk_while_writing_a_checkpoint_names_it_and_keeps_the_old_one(tmp_path, monkeypatch, sft_run_result):
     import safetensors.torch
 
-    from distill.checkpoint import save_checkpoint
-    from distill.presets import tiny
+    from distill.training.checkpoint import save_checkpoint
+    from distill.training.presets import tiny
 
     model, tok = _model_and_tokenizer(sft_run_result.out)
     dest = tmp_path / "step_1"
@@ -227,7 +227,7 @@ def test_a_full_disk_while_writing_a_checkpoint_names_it_and_keeps_the_old_one(t
     def full(*args, **kwargs):
         raise OSError(errno.ENOSPC, "No space left on device")
     monkeypatch.setattr(safetensors.torch, "save_file", full)
-    monkeypatch.setattr("distill.checkpoint_io.save_file", full)
+    monkeypatch.setattr("distill.qwen3.hf_io.save_file", full)
     with pytest.raises(OSError, match=r"no space left on the device while writing .*step_1; nothing there was "
                                       r"replaced \(what was written before is intact\)"):
         save_checkpoint(dest, model_state=model.state_dict(), model_config=model.config, tokenizer=tok,
@@ -242,9 +242,9 @@ def test_a_full_disk_while_writing_a_training_checkpoint_names_it_and_keeps_the_
     """save_training_checkpoint (one process): a full disk in the safetensors or in the DCP shards."""
     import torch.distributed.checkpoint as dcp
 
-    from distill.checkpoint import save_training_checkpoint
-    from distill.distributed import Dist
-    from distill.presets import tiny
+    from distill.training.checkpoint import save_training_checkpoint
+    from distill.training.distributed import Dist
+    from distill.training.presets import tiny
 
     model, tok = _model_and_tokenizer(sft_run_result.out)
     optim = torch.optim.AdamW(model.parameters(), lr=1e-3)
@@ -261,7 +261,7 @@ def test_a_full_disk_while_writing_a_training_checkpoint_names_it_and_keeps_the_
     def full(*args, **kwargs):
         raise OSError(errno.ENOSPC, "No space left on device")
     if where == "weights":
-        monkeypatch.setattr("distill.checkpoint_io.save_file", full)
+        monkeypatch.setattr("distill.qwen3.hf_io.save_file", full)
     else:
         monkeypatch.setattr(dcp, "save", full)
     with pytest.raises(OSError, match=r"no space left on the device while writing .*step_1; nothing there was "
@@ -272,9 +272,9 @@ def test_a_full_disk_while_writing_a_training_checkpoint_names_it_and_keeps_the_
 
 
 def test_checkpoints_follow_the_umask(tmp_path, sft_run_result):
-    from distill.checkpoint import save_checkpoint, save_training_checkpoint
-    from distill.distributed import Dist
-    from distill.presets import tiny
+    from distill.training.checkpoint import save_checkpoint, save_training_checkpoint
+    from distill.training.distributed import Dist
+    from distill.training.presets import tiny
 
     model, tok = _model_and_tokenizer(sft_run_result.out)
     optim = torch.optim.AdamW(model.parameters(), lr=1e-3)
@@ -311,7 +311,7 @@ def _with(i, **change):
     (_with(2, content="ok<|endoftext|>"), r"message 2 \(assistant\) contains the chat control token <\|endoftext\|>"),
 ])
 def test_bad_records_are_named(tmp_path, record, match):
-    from distill.data import read_messages
+    from distill.training.data import read_messages
 
     path = write_jsonl(str(tmp_path / "train.json"), [record])
     with pytest.raises(ValueError, match=match):
@@ -348,7 +348,7 @@ def test_eval_generate_names_a_bad_count(tmp_path, flag, value, fixture_data_dir
 
 
 def test_non_utf8_data_names_the_line(tmp_path):
-    from distill.data import read_messages
+    from distill.training.data import read_messages
 
     path = tmp_path / "train.json"
     path.write_bytes(json.dumps(HAND_WRITTEN[0]).encode() + b"\n" + b'{"messages": "caf\xe9"}\n')
@@ -359,8 +359,8 @@ def test_non_utf8_data_names_the_line(tmp_path):
 # ---- kill -9 inside a checkpoint write, then --resume: bit-identical to an uninterrupted run -------
 def worker(out, data, fault):
     """The subprocess of the fault test: the tiny SFT run, killed at ``fault`` when it is set."""
-    from distill.checkpoint import FAULT_ENV
-    from distill.trainer import train
+    from distill.training.checkpoint import FAULT_ENV
+    from distill.training.trainer import train
 
     if fault != "-":
         os.environ[FAULT_ENV] = fault

@@ -1,8 +1,8 @@
 """Model folders the project is given: code shipped in a folder never runs, config.json is read as
 transformers reads it (or refused naming the file and field), and a chat template is recognised
 only when it renders chats shaped like the project's as its kind does and finishes rendering them
-(distill.qwen3_config, distill.tokenizer, distill.chat, distill.model.CausalLM.from_pretrained,
-distill.run_setup)."""
+(distill.qwen3.config, distill.qwen3.tokenizer, distill.qwen3.chat, distill.qwen3.model.CausalLM.from_pretrained,
+distill.training.run_setup)."""
 import builtins
 import json
 import os
@@ -11,10 +11,10 @@ import time
 import pytest
 import torch
 
-from distill.chat import CHAT_TEMPLATES, QWEN3_NOTHINK_TEMPLATE, ChatTemplateError, template_kind
-from distill.model import CausalLM
-from distill.qwen3_config import HF_DEFAULTS, HF_REQUIRED, Qwen3Config
-from distill.tokenizer import load_tokenizer, model_vocab_size, save_tokenizer, train_tokenizer
+from distill.qwen3.chat import CHAT_TEMPLATES, QWEN3_NOTHINK_TEMPLATE, ChatTemplateError, template_kind
+from distill.qwen3.config import HF_DEFAULTS, HF_REQUIRED, Qwen3Config
+from distill.qwen3.model import CausalLM
+from distill.qwen3.tokenizer import load_tokenizer, model_vocab_size, save_tokenizer, train_tokenizer
 from distill_helpers import HAND_WRITTEN, tiny_cfg, tiny_qwen3_config
 
 transformers = pytest.importorskip("transformers")
@@ -104,7 +104,7 @@ def _loaders(path, tok, weights: bool):
     """Every way the project opens a model folder: eval.py (load_tokenizer, then CausalLM.from_pretrained)
     and train.py (run_setup: the teacher's tokenizer, the student and the teacher); a folder without
     weights is opened by load_tokenizer only. Each entry: (load, whether it reads the tokenizer files)."""
-    from distill.run_setup import build_student, load_teacher, resolve_tokenizer
+    from distill.training.run_setup import build_student, load_teacher, resolve_tokenizer
 
     if not weights:
         return {"load_tokenizer": (lambda: load_tokenizer(path), True)}

@@ -1,4 +1,4 @@
-"""What ``--resume`` refuses and reports (distill.checkpoint, distill.safe_dcp): a resume state that
+"""What ``--resume`` refuses and reports (distill.training.checkpoint, distill.training.safe_dcp): a resume state that
 would run code, a checkpoint.json that does not describe the state next to it, damaged shards and
 metadata (named, with the checkpoints that share them as hard links), and the newer checkpoints a
 run directory's resume passes over. Every refusal comes before anything in the run is written.
@@ -33,7 +33,7 @@ def _cfg(data, out, steps=4):
 @pytest.fixture(scope="module")
 def base_run(tmp_path_factory, fixture_data_dir):
     """The uninterrupted 4-step run (step_2, epoch_1, step_4): each test resumes a copy of it."""
-    from distill.trainer import train
+    from distill.training.trainer import train
 
     out = str(tmp_path_factory.mktemp("resume_base") / "run")
     train(_cfg(fixture_data_dir, out))
@@ -64,7 +64,7 @@ class _System:
 # ---- a resume state that would run code ---------------------------------------------------------
 @pytest.mark.parametrize("resume", ["checkpoint", "run directory"])
 def test_a_planted_metadata_is_refused_before_it_runs(tmp_path, base_run, fixture_data_dir, resume):
-    from distill.trainer import train
+    from distill.training.trainer import train
 
     out = _copy(base_run, tmp_path)
     marker = tmp_path / "ran"
@@ -84,9 +84,9 @@ def _plant_bytes_entry(ckpt, marker):
     entry of DCP) replaced by an object whose unpickling runs a command."""
     import torch.distributed.checkpoint as dcp
 
-    from distill import distributed as dd
-    from distill.checkpoint import load_resume_state
-    from distill.model import CausalLM
+    from distill.qwen3.model import CausalLM
+    from distill.training import distributed as dd
+    from distill.training.checkpoint import load_resume_state
 
     model = CausalLM.from_pretrained(ckpt)
     optim = torch.optim.AdamW(model.parameters(), lr=1e-3)
@@ -102,7 +102,7 @@ def _plant_bytes_entry(ckpt, marker):
 
 
 def test_a_planted_bytes_entry_is_refused_before_it_runs(tmp_path, base_run, fixture_data_dir):
-    from distill.trainer import train
+    from distill.training.trainer import train
 
     out = _copy(base_run, tmp_path)
     marker = tmp_path / "ran"
@@ -119,7 +119,7 @@ def test_a_planted_bytes_entry_is_refused_before_it_runs(tmp_path, base_run, fix
 
 
 def test_a_genuine_resume_continues_bit_identically(tmp_path, base_run, fixture_data_dir, capsys):
-    from distill.trainer import train
+    from distill.training.trainer import train
 
     out = _copy(base_run, tmp_path)
     for name in ("epoch_1", "step_4"):
@@ -156,7 +156,7 @@ def test_a_checkpoint_json_that_disagrees_with_its_state_is_refused(tmp_path, ba
                                                                      match):
     """Each field edited alone (the step together with the epoch it implies): refused, naming the
     field, both files and both values; the run directory is byte-identical afterwards."""
-    from distill.trainer import train
+    from distill.training.trainer import train
 
     out = _copy(base_run, tmp_path)
     ckpt = os.path.join(out, "step_4")
@@ -170,8 +170,8 @@ def test_a_checkpoint_json_that_disagrees_with_its_state_is_refused(tmp_path, ba
 def test_the_optimizer_step_is_checked_too(tmp_path, base_run, fixture_data_dir):
     """checkpoint.json and scheduler.pt both say step 2 over the step-4 AdamW state: refused, naming
     AdamW's per-parameter step in the DCP shards."""
-    from distill.checkpoint import _load_state
-    from distill.trainer import train
+    from distill.training.checkpoint import _load_state
+    from distill.training.trainer import train
 
     out = _copy(base_run, tmp_path)
     ckpt = os.path.join(out, "step_4")
@@ -188,7 +188,7 @@ def test_the_optimizer_step_is_checked_too(tmp_path, base_run, fixture_data_dir)
 
 
 def test_a_complete_run_says_so(tmp_path, base_run, fixture_data_dir, capsys):
-    from distill.trainer import train
+    from distill.training.trainer import train
 
     out = _copy(base_run, tmp_path)
     capsys.readouterr()
@@ -219,7 +219,7 @@ def _zero(fn):
                                                 r"\(truncated or corrupt\?\)"),
 ])
 def test_a_damaged_resume_state_names_the_file(tmp_path, base_run, fixture_data_dir, damage, rel, exc, match):
-    from distill.trainer import train
+    from distill.training.trainer import train
 
     out = _copy(base_run, tmp_path)
     ckpt = os.path.join(out, "step_2")
@@ -233,7 +233,7 @@ def test_a_damaged_resume_state_names_the_file(tmp_path, base_run, fixture_data_
 def test_a_run_directory_passes_over_damaged_checkpoints_and_says_so(tmp_path, base_run, fixture_data_dir, capsys):
     """step_4 and epoch_1 lack their .metadata: the run resumes step_2, logs both with their defect,
     and continues bit for bit (writing new epoch_1 and step_4 in their place)."""
-    from distill.trainer import train
+    from distill.training.trainer import train
 
     out = _copy(base_run, tmp_path)
     for name in ("epoch_1", "step_4"):
@@ -251,7 +251,7 @@ def test_a_run_directory_passes_over_damaged_checkpoints_and_says_so(tmp_path, b
 
 
 def test_a_run_directory_with_no_intact_checkpoint_names_each_defect(tmp_path, base_run, fixture_data_dir):
-    from distill.trainer import train
+    from distill.training.trainer import train
 
     out = _copy(base_run, tmp_path)
     for name in ("epoch_1", "step_4", "step_2"):
@@ -265,7 +265,7 @@ def test_a_run_directory_with_no_intact_checkpoint_names_each_defect(tmp_path, b
 def test_a_damaged_hard_linked_shard_names_both_checkpoints(tmp_path, base_run, fixture_data_dir, capsys):
     """step_4 as the trainer writes it (hard links to epoch_1's files), the shard truncated in
     place: the error names the other checkpoint that holds the same file."""
-    from distill.trainer import train
+    from distill.training.trainer import train
 
     out = _copy(base_run, tmp_path)
     shutil.rmtree(os.path.join(out, "step_4"))
@@ -287,7 +287,7 @@ def test_the_metadata_allow_list_admits_what_dcp_writes_and_nothing_else(tmp_pat
     one more global (here a harmless builtins.print) is refused with the global named."""
     import io
 
-    from distill import safe_dcp
+    from distill.training import safe_dcp
 
     dcp_dir = os.path.join(base_run, "step_2", "resume", "dcp")
     md = safe_dcp.read_metadata(dcp_dir)
@@ -305,9 +305,9 @@ def worker(ckpt, marker, out):
     and records what it raised."""
     import torch.distributed as dist
 
-    from distill import distributed as dd
-    from distill.checkpoint import load_resume_state
-    from distill.model import CausalLM
+    from distill.qwen3.model import CausalLM
+    from distill.training import distributed as dd
+    from distill.training.checkpoint import load_resume_state
 
     d = dd.setup("cpu")
     errors = []
@@ -326,7 +326,8 @@ def worker(ckpt, marker, out):
             errors.append(f"{type(e).__name__}: {e}")
     with open(os.path.join(out, f"rank_{d.rank}.json"), "w") as f:
         json.dump(errors, f)
-    dist.destroy_process_group()
+    del model, optim, sched
+    dd.teardown()
 
 
 @pytest.mark.slow

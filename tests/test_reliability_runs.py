@@ -1,8 +1,8 @@
 """What owns a run directory and what a run may be pointed at: one process per run directory and
 per pipeline folder (``RUN/.lock``), a checkpoint resumed only into its own run or an empty folder,
 ``--out`` never a checkpoint, and the limits (context length, output folder, episodes) checked
-before any work (distill.run_dir, distill.trainer, distill.pipeline, distill.evaluate,
-distill.closed_loop, planning_eval.files)."""
+before any work (distill.training.run_dir, distill.training.trainer, distill.experiment.pipeline,
+distill.evaluation.evaluate, distill.evaluation.closed_loop, planning_eval.files)."""
 import dataclasses
 import json
 import os
@@ -51,8 +51,8 @@ def test_a_second_run_started_during_a_checkpoint_write_is_refused(tmp_path, fix
     """While the first run has its step_1 checkpoint under a temporary name, a second train.py on
     the same --out (with --overwrite, the most destructive way in) is refused naming the first's
     pid; the first's temporary survives and the first run ends with all its checkpoints."""
-    import distill.checkpoint as ck
-    from distill.trainer import train
+    import distill.training.checkpoint as ck
+    from distill.training.trainer import train
 
     out = tmp_path / "run"
     second = {}
@@ -82,7 +82,7 @@ def test_a_second_run_started_during_a_checkpoint_write_is_refused(tmp_path, fix
 
 
 def test_the_lock_is_held_for_the_run_and_released_after(tmp_path, fixture_data_dir):
-    from distill.trainer import train
+    from distill.training.trainer import train
 
     out = tmp_path / "run"
     out.mkdir()
@@ -99,7 +99,7 @@ def test_the_lock_is_held_for_the_run_and_released_after(tmp_path, fixture_data_
 
 
 def test_a_pipeline_folder_is_locked_and_its_recipe_record_waits_for_the_reuse_checks(tmp_path):
-    from distill.pipeline import RECIPES, run_pipeline
+    from distill.experiment.pipeline import RECIPES, run_pipeline
 
     out = tmp_path / "pipe"
     smoke = RECIPES["smoke"]
@@ -123,7 +123,7 @@ def test_a_pipeline_folder_is_locked_and_its_recipe_record_waits_for_the_reuse_c
 @pytest.fixture(scope="module")
 def run_a(tmp_path_factory, fixture_data_dir):
     """A 4-step SFT run with a checkpoint every step."""
-    from distill.trainer import train
+    from distill.training.trainer import train
 
     out = str(tmp_path_factory.mktemp("ra") / "RA")
     train(_sft(out, fixture_data_dir, steps=4))
@@ -131,7 +131,7 @@ def run_a(tmp_path_factory, fixture_data_dir):
 
 
 def test_resuming_a_checkpoint_into_another_run_is_refused(tmp_path, fixture_data_dir, run_a):
-    from distill.trainer import train
+    from distill.training.trainer import train
 
     rb = str(tmp_path / "RB")
     train(_sft(rb, fixture_data_dir, steps=3))
@@ -144,7 +144,7 @@ def test_resuming_a_checkpoint_into_another_run_is_refused(tmp_path, fixture_dat
 
 
 def test_a_checkpoint_branches_into_an_empty_folder_with_its_runs_metrics(tmp_path, fixture_data_dir, run_a):
-    from distill.trainer import train
+    from distill.training.trainer import train
 
     branch = str(tmp_path / "branch")
     history = train(_sft(branch, fixture_data_dir, steps=4), resume=os.path.join(run_a, "step_2"))
@@ -159,7 +159,7 @@ def test_a_checkpoint_branches_into_an_empty_folder_with_its_runs_metrics(tmp_pa
 
 @pytest.mark.parametrize("inside", [False, True])
 def test_out_inside_a_checkpoint_directory_is_refused(tmp_path, fixture_data_dir, run_a, inside):
-    from distill.trainer import train
+    from distill.training.trainer import train
 
     ckpt = os.path.join(run_a, "step_4")
     before = _tree(ckpt)
@@ -173,7 +173,7 @@ def test_out_inside_a_checkpoint_directory_is_refused(tmp_path, fixture_data_dir
 
 def test_overwrite_over_a_symlinked_checkpoint_removes_the_link_and_names_it(tmp_path, fixture_data_dir, run_a,
                                                                             capsys):
-    from distill.trainer import train
+    from distill.training.trainer import train
 
     rb = tmp_path / "RB"
     rb.mkdir()
@@ -188,7 +188,7 @@ def test_overwrite_over_a_symlinked_checkpoint_removes_the_link_and_names_it(tmp
 
 # ---- limits before work ------------------------------------------------------------------------
 def _no_model_load(monkeypatch):
-    from distill.model import CausalLM
+    from distill.qwen3.model import CausalLM
 
     def refuse(*a, **k):
         raise AssertionError("the model was loaded before the limits were checked")
@@ -208,7 +208,7 @@ def _short_context_copy(src: str, dst, positions: int) -> str:
 
 def test_a_training_row_past_the_models_positions_is_refused_before_anything(tmp_path, fixture_data_dir,
                                                                             sft_teacher_dir):
-    from distill.trainer import train
+    from distill.training.trainer import train
 
     out = tmp_path / "run"
     cfg = tiny_cfg("gkd", fixture_data_dir, str(out), teacher=sft_teacher_dir)
@@ -229,7 +229,7 @@ def test_a_training_row_past_the_models_positions_is_refused_before_anything(tmp
 
 def test_eval_generate_checks_context_and_output_folder_before_the_model_loads(tmp_path, fixture_data_dir,
                                                                                sft_teacher_dir, monkeypatch):
-    from distill.evaluate import evaluate_checkpoint
+    from distill.evaluation.evaluate import evaluate_checkpoint
     from planning_eval import synthetic
 
     data = tmp_path / "data"
@@ -248,7 +248,7 @@ def test_eval_generate_checks_context_and_output_folder_before_the_model_loads(t
 
 
 def test_closed_loop_checks_output_episodes_and_context_before_simulating(tmp_path, sft_teacher_dir, monkeypatch):
-    import distill.closed_loop as dcl
+    import distill.evaluation.closed_loop as dcl
 
     blocker = tmp_path / "a_file"
     blocker.write_text("x")

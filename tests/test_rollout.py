@@ -9,7 +9,7 @@ import pytest
 import torch
 
 import rollout
-from distill.model import CausalLM
+from distill.qwen3.model import CausalLM
 from distill_helpers import tiny_qwen3_config
 from rollout import KVCache, generate
 
@@ -728,8 +728,8 @@ def test_kv_cache_shared_block_and_sdpa_mask():
 
 def test_fused_cpu_path_is_bit_identical_to_the_module_path(monkeypatch):
     """The fp32 CPU cached forward (fused q/k/v and gate/up matmuls, the additive mask) gives the
-    same floats as the plain module path (``distill.model.FUSED_CPU_DECODE`` off)."""
-    import distill.model
+    same floats as the plain module path (``distill.qwen3.model.FUSED_CPU_DECODE`` off)."""
+    import distill.qwen3.model
 
     for tied, kv, bias in ((True, 2, False), (False, 1, False), (True, 4, False), (True, 2, True)):
         model = tiny_model(seed=24, tied=tied, kv=kv)
@@ -746,7 +746,7 @@ def test_fused_cpu_path_is_bit_identical_to_the_module_path(monkeypatch):
         outs = []
         for fused in (True, False):
             cache = KVCache(*model.kv_layout()[:1], 3, 24, *model.kv_layout()[1:], dtype=torch.float32, device="cpu")
-            monkeypatch.setattr(distill.model, "FUSED_CPU_DECODE", fused)
+            monkeypatch.setattr(distill.qwen3.model, "FUSED_CPU_DECODE", fused)
             with torch.inference_mode():
                 cache.open(valid)
                 steps = [model.forward_cached(ids, pos, cache)]

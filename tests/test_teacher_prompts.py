@@ -1,4 +1,4 @@
-"""distill.teacher_prompts (``train.overlap_teacher_prompts``): the teacher's prompts scored in a
+"""distill.training.teacher_prompts (``train.overlap_teacher_prompts``): the teacher's prompts scored in a
 background thread, then only the completions, against a full teacher forward over the same rows."""
 import dataclasses
 import math
@@ -6,9 +6,9 @@ import math
 import pytest
 import torch
 
-from distill import teacher_prompts
-from distill.data import collate
-from distill.model import CausalLM
+from distill.qwen3.model import CausalLM
+from distill.training import teacher_prompts
+from distill.training.data import collate
 from distill_helpers import tiny_cfg, tiny_qwen3_config
 
 VOCAB = 96
@@ -54,7 +54,7 @@ def test_a_row_that_does_not_start_with_its_prompt_and_errors_in_the_thread():
 @pytest.mark.parametrize("method", ["gkd", "rl"])
 def test_training_with_the_overlap_matches_training_without_it(method, fixture_data_dir, sft_teacher_dir, tmp_path,
                                                                monkeypatch):
-    from distill.trainer import train
+    from distill.training.trainer import train
 
     calls = []
     scored = teacher_prompts.hidden_states
@@ -77,8 +77,8 @@ def test_training_with_the_overlap_matches_training_without_it(method, fixture_d
 
 def test_the_overlap_is_refused_off_the_cpu_and_with_a_sharded_teacher(fixture_data_dir, sft_teacher_dir, tmp_path,
                                                                        monkeypatch):
-    from distill import distributed as dd
-    from distill.trainer import setup
+    from distill.training import distributed as dd
+    from distill.training.trainer import setup
 
     cfg = tiny_cfg("gkd", fixture_data_dir, str(tmp_path / "run"), teacher=sft_teacher_dir,
                    overlap_teacher_prompts=True)

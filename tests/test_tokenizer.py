@@ -1,9 +1,9 @@
-"""distill.tokenizer: a Qwen-style byte-level BPE that transformers.AutoTokenizer loads."""
+"""distill.qwen3.tokenizer: a Qwen-style byte-level BPE that transformers.AutoTokenizer loads."""
 import os
 
 import pytest
 
-from distill.tokenizer import (
+from distill.qwen3.tokenizer import (
     check_same_tokenizer,
     eos_token_ids,
     load_tokenizer,
@@ -97,8 +97,8 @@ def test_errors(tmp_path, saved):
 def test_a_preset_run_trains_the_configured_number_split(fixture_data_dir):
     import dataclasses
 
-    from distill.presets import tiny
-    from distill.run_setup import resolve_tokenizer
+    from distill.training.presets import tiny
+    from distill.training.run_setup import resolve_tokenizer
 
     cfg = tiny("sft")
     for numbers, piece in (("digits", "7"), ("decimal", ".74")):

@@ -1,4 +1,4 @@
-"""train.py / distill.trainer end to end on the tiny preset (CPU, seconds).
+"""train.py / distill.training.trainer end to end on the tiny preset (CPU, seconds).
 
 Golden losses: tests/golden/{sft,gkd,rl}_tiny.txt hold the first steps' losses (``step value``).
 Regenerate them after an intended change of the numerics with
@@ -72,9 +72,9 @@ def test_sft_loss_falls_and_metrics_are_logged(run):
 def val_jsd(student_dir, teacher_dir, data):
     """Mean per-token JSD(beta=0.5) of student vs teacher on ``data``'s held-out answers."""
     import losses
-    from distill.data import collate, load_examples
-    from distill.model import CausalLM
-    from distill.tokenizer import load_tokenizer
+    from distill.qwen3.model import CausalLM
+    from distill.qwen3.tokenizer import load_tokenizer
+    from distill.training.data import collate, load_examples
 
     tok = load_tokenizer(teacher_dir)
     exs = load_examples(os.path.join(data, "val.json"), tok, max_prompt_tokens=2048, max_answer_tokens=512)
@@ -86,11 +86,11 @@ def val_jsd(student_dir, teacher_dir, data):
 
 
 def test_gkd_lowers_held_out_jsd_and_logs_on_policy_quantities(run, fixture_data_dir, sft_teacher_dir):
-    from distill.checkpoint import save_checkpoint
-    from distill.config import RunConfig
-    from distill.model import CausalLM
-    from distill.presets import model_preset
-    from distill.tokenizer import load_tokenizer
+    from distill.qwen3.model import CausalLM
+    from distill.qwen3.tokenizer import load_tokenizer
+    from distill.training.checkpoint import save_checkpoint
+    from distill.training.config import RunConfig
+    from distill.training.presets import model_preset
 
     history, out = run("gkd", steps=8)
     teacher = sft_teacher_dir
@@ -110,7 +110,7 @@ def test_gkd_lowers_held_out_jsd_and_logs_on_policy_quantities(run, fixture_data
 def test_checkpoint_loads_in_transformers_with_equal_logits(sft_teacher_dir):
     from transformers import AutoModelForCausalLM, AutoTokenizer
 
-    from distill.model import CausalLM
+    from distill.qwen3.model import CausalLM
 
     path = sft_teacher_dir
     hf = AutoModelForCausalLM.from_pretrained(path, dtype=torch.float32).eval()
@@ -125,7 +125,7 @@ def test_checkpoint_loads_in_transformers_with_equal_logits(sft_teacher_dir):
 
 
 def test_resume_equals_uninterrupted(run, fixture_data_dir, sft_teacher_dir, tmp_path):
-    from distill.trainer import train
+    from distill.training.trainer import train
 
     full, out = run("gkd")
     cfg = tiny_run_cfg("gkd", fixture_data_dir, str(tmp_path / "resume"), teacher=sft_teacher_dir, steps=4)
@@ -143,7 +143,7 @@ def test_resume_equals_uninterrupted(run, fixture_data_dir, sft_teacher_dir, tmp
 
 
 def test_clear_errors(tmp_path, capsys, fixture_data_dir, sft_teacher_dir):
-    from distill.trainer import train
+    from distill.training.trainer import train
 
     data = fixture_data_dir
     with pytest.raises(ValueError, match="not a model directory"):
@@ -158,11 +158,11 @@ def test_clear_errors(tmp_path, capsys, fixture_data_dir, sft_teacher_dir):
         train(tiny_cfg("gkd", data, str(tmp_path / "c"), model=os.path.join(other, "step_1"),
                        teacher=sft_teacher_dir))
     # same tokenizer, different vocab_size
-    from distill.checkpoint import save_checkpoint
-    from distill.config import RunConfig
-    from distill.model import CausalLM
-    from distill.presets import model_preset
-    from distill.tokenizer import load_tokenizer
+    from distill.qwen3.model import CausalLM
+    from distill.qwen3.tokenizer import load_tokenizer
+    from distill.training.checkpoint import save_checkpoint
+    from distill.training.config import RunConfig
+    from distill.training.presets import model_preset
 
     vocab = CausalLM.from_pretrained(sft_teacher_dir).config.vocab_size
     wide = CausalLM(model_preset("tiny-student", vocab + 64), seed=0)
@@ -188,7 +188,7 @@ def _params(path):
 
 def test_global_token_normalisation_does_not_depend_on_the_split(fixture_data_dir, tmp_path):
     """Same global batch, micro-batch 1 x 4 vs 2 x 2: equal under global normalisation, not under legacy."""
-    from distill.trainer import train
+    from distill.training.trainer import train
 
     outs = {}
     for norm in ("global", "legacy"):
@@ -204,7 +204,7 @@ def test_global_token_normalisation_does_not_depend_on_the_split(fixture_data_di
 
 
 def test_seq_kd_and_fraction_mixing_run(fixture_data_dir, sft_teacher_dir, tmp_path):
-    from distill.trainer import train
+    from distill.training.trainer import train
 
     cfg = tiny_cfg("gkd", fixture_data_dir, str(tmp_path / "seqkd"), teacher=sft_teacher_dir, steps=2)
     cfg = dataclasses.replace(cfg, gkd=dataclasses.replace(cfg.gkd, seq_kd=True, mixing="fraction", lmbda=0.25,
@@ -218,7 +218,7 @@ def test_seq_kd_and_fraction_mixing_run(fixture_data_dir, sft_teacher_dir, tmp_p
 
 @pytest.mark.gpu
 def test_bf16_mixed_precision_gkd_step_on_gpu(run, fixture_data_dir, sft_teacher_dir, tmp_path):
-    from distill.trainer import train
+    from distill.training.trainer import train
 
     out = str(tmp_path / "gpu")
     cfg = tiny_cfg("gkd", fixture_data_dir, out, teacher=sft_teacher_dir, steps=2)
@@ -237,10 +237,10 @@ def test_sft_loss_is_the_mean_over_the_supervised_tokens(completion_only, norm, 
     """The first step's logged loss against a float64 reference from the starting weights: the
     answer's tokens (completion_only_loss, the default) or every token after the first (False);
     their mean over the batch (loss_norm=global) or each sequence's mean, averaged (sequence)."""
-    from distill.data import load_examples
-    from distill.model import CausalLM
-    from distill.tokenizer import load_tokenizer
-    from distill.trainer import train
+    from distill.qwen3.model import CausalLM
+    from distill.qwen3.tokenizer import load_tokenizer
+    from distill.training.data import load_examples
+    from distill.training.trainer import train
 
     start, data = sft_teacher_dir, fixture_data_dir
     cfg = tiny_cfg("sft", data, str(tmp_path / "lm"), model=start, steps=1, completion_only_loss=completion_only,
@@ -263,7 +263,7 @@ def test_sft_loss_is_the_mean_over_the_supervised_tokens(completion_only, norm, 
 
 
 def test_completion_only_loss_false_is_an_sft_option(tmp_path, fixture_data_dir, sft_teacher_dir):
-    from distill.trainer import train
+    from distill.training.trainer import train
 
     cfg = tiny_cfg("gkd", fixture_data_dir, str(tmp_path / "a"), teacher=sft_teacher_dir, completion_only_loss=False)
     with pytest.raises(ValueError, match="completion_only_loss=false is an sft option"):
@@ -275,8 +275,8 @@ def test_rollouts_pass_the_resolved_cuda_graph_setting(monkeypatch, fixture_data
     """sampling.cuda_graph (None: on for CUDA) reaches every rollout.generate call of the trainer,
     resolved for the run's device: off on the CPU, so CPU runs are unchanged."""
     import rollout
-    from distill.config import SamplingConfig
-    from distill.trainer import train
+    from distill.training.config import SamplingConfig
+    from distill.training.trainer import train
 
     assert SamplingConfig().cuda_graph is None
     real, calls = rollout.generate, []
@@ -303,7 +303,7 @@ def test_rollouts_pass_the_resolved_cuda_graph_setting(monkeypatch, fixture_data
 def test_inference_copy_only_when_the_method_samples(monkeypatch, fixture_data_dir, sft_teacher_dir, tmp_path):
     """The student's bf16 / FSDP inference copy is built for gkd and rl, never for sft (mixed
     precision is faked on the CPU: setup only, no step runs)."""
-    from distill import trainer
+    from distill.training import trainer
 
     monkeypatch.setattr(trainer, "compute_dtype", lambda cfg, device: torch.bfloat16)
     for method, sampled in (("sft", False), ("gkd", True), ("rl", True)):
@@ -316,12 +316,12 @@ def test_inference_copy_only_when_the_method_samples(monkeypatch, fixture_data_d
 
 
 def test_evaluate_passes_cuda_graph(monkeypatch, sft_teacher_dir, synthetic_data_dir, tmp_path):
-    """distill.evaluate: generate_answers resolves cuda_graph (None: on for a CUDA model) for
+    """distill.evaluation.evaluate: generate_answers resolves cuda_graph (None: on for a CUDA model) for
     rollout.generate; evaluate_checkpoint and main hand theirs down unchanged."""
     import rollout
-    from distill import evaluate
-    from distill.model import CausalLM
-    from distill.tokenizer import load_tokenizer
+    from distill.evaluation import evaluate
+    from distill.qwen3.model import CausalLM
+    from distill.qwen3.tokenizer import load_tokenizer
 
     real, calls = rollout.generate, []
 
@@ -390,7 +390,7 @@ def test_rollout_graphs_persist_across_steps_with_in_place_weight_copies(monkeyp
     bucket) is captured once over 3 steps."""
     import rollout
     import rollout.sampler
-    from distill import trainer
+    from distill.training import trainer
 
     monkeypatch.setattr(rollout.sampler, "_GraphStep", _EagerGraphStep)
     monkeypatch.setattr(rollout, "resolve_cuda_graph", lambda flag, device: True)
@@ -409,7 +409,7 @@ def test_gpu_rollouts_keep_their_graphs_across_steps(fixture_data_dir, sft_teach
     """On CUDA (sampling.cuda_graph unset: on) the bf16 inference copy's graphs survive the weight
     copies of later steps: each (batch, bucket) is captured once, the copy's storage never moves."""
     import rollout
-    from distill import trainer
+    from distill.training import trainer
 
     cfg = tiny_cfg("rl", fixture_data_dir, str(tmp_path / "g"), teacher=sft_teacher_dir, steps=3)
     cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, precision="auto", device="cuda"))

@@ -1,9 +1,9 @@
 """The Qwen3 model configuration: ``Qwen3Config``, HF ``config.json`` in and out.
 
-One place for the config type, so the model (``distill.model``) and its checkpoint I/O
-(``distill.checkpoint_io``) both depend on it and not on each other:
-``distill.model`` -> ``distill.checkpoint_io`` -> ``distill.qwen3_config``. ``distill.model``
-re-exports ``Qwen3Config`` (``from distill.model import Qwen3Config`` is the usual spelling).
+One place for the config type, so the model (``distill.qwen3.model``) and its checkpoint I/O
+(``distill.qwen3.hf_io``) both depend on it and not on each other:
+``distill.qwen3.model`` -> ``distill.qwen3.hf_io`` -> ``distill.qwen3.config``. ``distill.qwen3.model``
+re-exports ``Qwen3Config`` (``from distill.qwen3.model import Qwen3Config`` is the usual spelling).
 
 Contract:
   * Fields carry their HF names; ``__post_init__`` refuses a shape or an option whose math the
@@ -33,7 +33,7 @@ from typing import Any
 
 __all__ = ["Qwen3Config", "HF_REQUIRED", "HF_DEFAULTS", "MODEL_TYPES", "read_config_json", "refuse_auto_map"]
 
-MODEL_TYPES = ("qwen3",)  # the HF model_type values whose math distill.model implements
+MODEL_TYPES = ("qwen3",)  # the HF model_type values whose math distill.qwen3.model implements
 
 # The shape fields a config.json must give: transformers' Qwen3Config defaults for them (hidden 4096,
 # MLP 22016, 32 layers, 32 heads, 32 KV heads, head_dim 128, vocab 151936) are an 8B-like shape no

@@ -1,7 +1,7 @@
 """Training checkpoints: an HF model directory plus the state to resume exactly.
 
 Layout of ``RUN/epoch_<k>/`` and ``RUN/step_<n>/`` (layout 2, ``LAYOUT_VERSION``):
-  * ``config.json``, ``model.safetensors`` (``distill.checkpoint_io``: HF names, consolidated, loads in
+  * ``config.json``, ``model.safetensors`` (``distill.qwen3.hf_io``: HF names, consolidated, loads in
     ``transformers.AutoModelForCausalLM``), the tokenizer files and chat template. The weights' dtype
     is ``checkpoint.dtype``: "source" (default) = the dtype that the student's source config.json
     declares (bfloat16 for the Qwen3 releases, float32 for the model presets), or float32 / bfloat16;
@@ -23,7 +23,7 @@ Layout of ``RUN/epoch_<k>/`` and ``RUN/step_<n>/`` (layout 2, ``LAYOUT_VERSION``
       - ``scheduler.pt`` (rank 0): the LR schedule's state;
       - ``rng_<rank>.pt``: each rank's RNG states (torch CPU, CUDA of the rank's device, python,
         numpy as tensors). A rank with no file of its own (resumed on more ranks) takes rank 0's.
-    The data position is the step: the batch plan of ``distill.batcher`` is a pure function of it.
+    The data position is the step: the batch plan of ``distill.training.batcher`` is a pure function of it.
 
 Written once per save: when an epoch checkpoint and a step checkpoint fall on the same step, the
 first name (``epoch_<k>``) is written and the second is a directory of hard links to its files
@@ -35,7 +35,7 @@ Atomic: the whole directory is written under a temporary name next to its destin
 (``.NAME.tmp-*``; rank 0 creates it and broadcasts its name, every rank writes its shards and RNG
 file into it) and moved into place by rank 0 with ``os.replace`` after all ranks have finished, so
 a killed run never leaves a half-written checkpoint under a final name; an older checkpoint of the
-same name is first moved aside (``.NAME.old-*``), and put back by ``distill.run_dir`` if the
+same name is first moved aside (``.NAME.old-*``), and put back by ``distill.training.run_dir`` if the
 process died before the new one was in place. An error on any rank is raised on every rank. The
 waits are collectives under the process group's timeout (``dist.timeout_minutes``).
 
@@ -45,7 +45,7 @@ full AdamW state per rank), and the run's next checkpoints are written in layout
 
 Reading a resume state runs no code from it: ``scheduler.pt``, ``rng_<rank>.pt`` and
 ``trainer_state.pt`` load with ``torch.load(weights_only=True)``; the DCP folder loads through
-``distill.safe_dcp`` (``.metadata`` with an allow-list unpickler of DCP's own metadata classes, the
+``distill.training.safe_dcp`` (``.metadata`` with an allow-list unpickler of DCP's own metadata classes, the
 shards' non-tensor entries with ``weights_only=True``); anything else is refused naming the file and
 the global. On resume (``load_resume_state`` with the run's ``total``) every field of
 ``checkpoint.json`` must agree with the state next to it before anything is restored: the step with
@@ -72,7 +72,7 @@ import warnings
 import numpy as np
 import torch
 
-from distill.config import RunConfig, from_dict, to_dict
+from distill.training.config import RunConfig, from_dict, to_dict
 from planning_eval.files import atomic_write_text, disk_full, umask_mode
 
 __all__ = ["save_checkpoint", "save_training_checkpoint", "load_resume_state", "read_checkpoint_info",
@@ -98,7 +98,7 @@ def with_stop_ids(model_config, tokenizer):
     where they are unset (a real Qwen3 chat config already has its own, which are kept)."""
     import dataclasses
 
-    from distill.tokenizer import eos_token_ids, pad_token_id
+    from distill.qwen3.tokenizer import eos_token_ids, pad_token_id
 
     eos = model_config.eos_token_id if model_config.eos_token_id is not None else eos_token_ids(tokenizer)[0]
     pad = model_config.pad_token_id if model_config.pad_token_id is not None else pad_token_id(tokenizer)
@@ -108,8 +108,8 @@ def with_stop_ids(model_config, tokenizer):
 def generation_config(tokenizer, sampling=None, base: dict | None = None) -> dict:
     """The ``generation_config.json`` of a checkpoint: ``base`` (the source model's), then the stop
     set (ours first, any further ids of ``base`` kept), the pad id and, with a
-    ``distill.config.SamplingConfig``, its sampling settings."""
-    from distill.tokenizer import eos_token_ids, pad_token_id
+    ``distill.training.config.SamplingConfig``, its sampling settings."""
+    from distill.qwen3.tokenizer import eos_token_ids, pad_token_id
 
     gen = dict(base or {})
     old = gen.get("eos_token_id")
@@ -145,8 +145,8 @@ def export_dtype(choice: str, source: str) -> torch.dtype:
         return _DTYPES[choice]
     if choice != "source":
         raise ValueError(f"checkpoint.dtype must be one of ('source', 'float32', 'bfloat16'), got {choice!r}")
-    from distill.presets import MODEL_PRESETS, model_preset
-    from distill.qwen3_config import Qwen3Config
+    from distill.qwen3.config import Qwen3Config
+    from distill.training.presets import MODEL_PRESETS, model_preset
 
     declared = (model_preset(source) if source in MODEL_PRESETS else Qwen3Config.from_json(source)).torch_dtype
     if declared not in _DTYPES:
@@ -238,8 +238,8 @@ def _write_model_dir(tmp: str, path: str, *, model_state: dict, model_config, to
     """The HF part of a checkpoint into ``tmp`` (``path``: its final name, for the fault points)."""
     import dataclasses
 
-    from distill.checkpoint_io import save_hf_checkpoint
-    from distill.tokenizer import save_tokenizer
+    from distill.qwen3.hf_io import save_hf_checkpoint
+    from distill.qwen3.tokenizer import save_tokenizer
 
     dtype = str(next(iter(model_state.values())).dtype).replace("torch.", "")
     config = dataclasses.replace(with_stop_ids(model_config, tokenizer), torch_dtype=dtype)
@@ -258,9 +258,9 @@ def save_checkpoint(path: str | os.PathLike, *, model_state: dict, model_config,
     checkpoints with ``save_training_checkpoint``).
 
     Args:
-        model_state: full state dict, our parameter names (``distill.model.CausalLM``), any device;
+        model_state: full state dict, our parameter names (``distill.qwen3.model.CausalLM``), any device;
             written in its dtype.
-        model_config: ``distill.model.Qwen3Config`` of the student.
+        model_config: ``distill.qwen3.model.Qwen3Config`` of the student.
         tokenizer: a ``transformers`` tokenizer (saved with its chat template).
         run_config: written as run_config.json, its sampling settings into generation_config.json;
             None for a model directory that no run wrote (no run_config.json, stop ids only).
@@ -311,7 +311,7 @@ def _single_process_quiet():
 def _agree(failed: bool, d, what: str, error: BaseException | None) -> None:
     """Every rank learns whether any rank failed (a collective under the process group's timeout);
     then each raises: its own error, or one naming ``what`` and the other rank."""
-    from distill import distributed as dd
+    from distill.training import distributed as dd
 
     if dd.any_rank(failed, d):
         if error is not None:
@@ -331,14 +331,14 @@ def save_training_checkpoint(paths, *, model: torch.nn.Module, optim: torch.opti
         paths: the checkpoint directories of this step (``epoch_<k>``, ``step_<n>``); the first is
             written, the others are hard links to it.
         model, optim, sched: the (FSDP2-sharded, or plain) student, its AdamW and its LR schedule.
-        d: ``distill.distributed.Dist``.
+        d: ``distill.training.distributed.Dist``.
         dtype: of model.safetensors (``export_dtype``; None: the parameters' own, fp32).
         save_state: write ``resume/`` (False: a model directory with its checkpoint.json only).
-        data_fingerprint: ``distill.run_dir.data_fingerprint`` of the training file.
+        data_fingerprint: ``distill.training.run_dir.data_fingerprint`` of the training file.
     """
     import torch.distributed.checkpoint as dcp
 
-    from distill import distributed as dd
+    from distill.training import distributed as dd
 
     paths = [os.path.abspath(os.fspath(p)) for p in ([paths] if isinstance(paths, (str, os.PathLike)) else paths)]
     if not paths:
@@ -493,7 +493,7 @@ def checkpoint_defect(path: str | os.PathLike) -> str | None:
     (allow-list unpickler), not the shards' contents. Raises for what is never passed over: a
     malformed ``checkpoint.json`` or one of another layout (``read_checkpoint_info``), and a
     ``.metadata`` refused for what it would run (``safe_dcp.ResumeStateRefused``)."""
-    from distill import safe_dcp
+    from distill.training import safe_dcp
 
     path = os.fspath(path)
     info = read_checkpoint_info(path)
@@ -529,7 +529,7 @@ def resumable(path: str | os.PathLike) -> bool:
 
 
 def _refuse(fn: str, what: str, recorded, found, where: str, path: str) -> ValueError:
-    from distill import safe_dcp
+    from distill.training import safe_dcp
 
     return ValueError(f"--resume {path}: refused: {fn} says {what} {recorded!r}, but {where} has {found!r}; "
                       f"{INFO_FILE} does not describe the state next to it (edited, or files of two checkpoints "
@@ -564,7 +564,7 @@ def _check_info(path: str, info: dict, folder: str, total: int | None) -> None:
     any of the state is loaded: step <= the run's ``total``, epoch = step / the steps per epoch of
     the checkpoint's own config and data, the world size = its RNG files and shard files, dtype =
     model.safetensors'. ValueError naming the field, the files and both values."""
-    from distill import safe_dcp
+    from distill.training import safe_dcp
 
     fn = os.path.join(path, INFO_FILE)
     step = info["step"]
@@ -598,7 +598,7 @@ def _check_info(path: str, info: dict, folder: str, total: int | None) -> None:
 
 def _agree_load(failed: bool, d, path: str, error: BaseException | None) -> None:
     """Every rank learns whether any rank failed to load ``path`` (a collective); then each raises."""
-    from distill import distributed as dd
+    from distill.training import distributed as dd
 
     if dd.any_rank(failed, d):
         if error is not None:
@@ -618,7 +618,7 @@ def load_resume_state(path: str | os.PathLike, *, model: torch.nn.Module, optim:
     optimizer state on every rank; the weights are those the model was built from (the
     checkpoint's fp32 safetensors).
 
-    Nothing runs code: the DCP folder loads through ``distill.safe_dcp`` (an allow-list unpickler for
+    Nothing runs code: the DCP folder loads through ``distill.training.safe_dcp`` (an allow-list unpickler for
     ``.metadata``, ``weights_only`` for its non-tensor entries), every other file with
     ``torch.load(weights_only=True)``. Damage (a missing, truncated or corrupt file) is an error
     naming the file, and the other checkpoints that share it as a hard link.
@@ -627,8 +627,8 @@ def load_resume_state(path: str | os.PathLike, *, model: torch.nn.Module, optim:
     agree with the state it describes before anything is restored (``_check_info``), its step with
     the LR schedule's and AdamW's step counts, and the step must not be past ``total``; otherwise a
     ValueError names the field, the file and both values. None restores the state as recorded."""
-    from distill import distributed as dd
-    from distill import safe_dcp
+    from distill.training import distributed as dd
+    from distill.training import safe_dcp
 
     path = os.fspath(path)
     info = read_checkpoint_info(path)

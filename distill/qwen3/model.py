@@ -44,8 +44,8 @@ Deliberate deviations from HF:
      and memory-efficient kernels reject a mask with unequal head counts, which left the math
      kernel); on the CPU the flash kernel already takes that combination, bit-identical to
      expanded heads and no faster with them (BENCHMARKS.md, E2), so it is left as is.
-Checkpoint reading/writing (HF directory layout, safetensors) lives in ``distill/checkpoint_io.py``,
-the config type in ``distill/qwen3_config.py`` (re-exported here); imports point
+Checkpoint reading/writing (HF directory layout, safetensors) lives in ``distill/qwen3/hf_io.py``,
+the config type in ``distill/qwen3/config.py`` (re-exported here); imports point
 ``model`` -> ``checkpoint_io`` -> ``qwen3_config``, never back.
 """
 from __future__ import annotations
@@ -58,8 +58,8 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
-from distill.checkpoint_io import check_state_dict, load_hf_checkpoint, save_hf_checkpoint
-from distill.qwen3_config import Qwen3Config
+from distill.qwen3.config import Qwen3Config
+from distill.qwen3.hf_io import check_state_dict, load_hf_checkpoint, save_hf_checkpoint
 
 __all__ = ["Qwen3Config", "CausalLM", "RMSNorm"]
 
@@ -291,7 +291,7 @@ class CausalLM(nn.Module):
         """Load an HF Qwen3 directory (config.json + model.safetensors or sharded safetensors with
         model.safetensors.index.json) without instantiating transformers classes, so no code in the
         folder runs (an ``auto_map`` in config.json is refused). config.json is read as transformers'
-        Qwen3Config reads it (``distill.qwen3_config``); tensors that do not fit it are refused naming
+        Qwen3Config reads it (``distill.qwen3.config``); tensors that do not fit it are refused naming
         the config fields that decide them."""
         config, state = load_hf_checkpoint(path)
         with torch.device("meta"):

@@ -3,7 +3,7 @@
 Contract (``python eval.py generate ...`` calls ``main`` with its options as keyword arguments; the
 pipeline calls ``evaluate_checkpoint``):
   1. The prompts are the split's JSONL messages without the assistant answer, rendered with the
-     checkpoint's own chat template in the Qwen3 no-think form (``distill.data.render``): exactly
+     checkpoint's own chat template in the Qwen3 no-think form (``distill.training.data.render``): exactly
      the prompts the models were trained on.
   2. Decoding is greedy (``rollout.generate``, temperature 0), ``max_new_tokens`` 512 by default,
      stopping at ``<|im_end|>`` / ``<|endoftext|>``. Prompts are sorted by length and batched so
@@ -33,9 +33,9 @@ import torch
 
 import planning_eval
 import rollout
-from distill.data import render
-from distill.model import CausalLM
-from distill.tokenizer import eos_token_ids, load_tokenizer, pad_token_id
+from distill.qwen3.model import CausalLM
+from distill.qwen3.tokenizer import eos_token_ids, load_tokenizer, pad_token_id
+from distill.training.data import render
 from planning_eval import layout
 from planning_eval.loaders import write_json, write_jsonl, write_pickle
 from planning_eval.metrics import format_table, score
@@ -100,7 +100,7 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, data_dir: str | os.PathLi
     """Generate, parse and score one checkpoint on ``DATA/<split>.json``; returns the metrics dict
     (with ``"checkpoint"``, ``"split"`` and ``"generate_seconds"`` added). ``cuda_graph``: None =
     CUDA graphs on when ``device`` is CUDA (``generate_answers``)."""
-    from distill.qwen3_config import Qwen3Config
+    from distill.qwen3.config import Qwen3Config
     from planning_eval.files import writable_directory
 
     data_dir = Path(data_dir)

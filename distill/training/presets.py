@@ -12,7 +12,7 @@ Run presets:
     accumulation window); GKD and RL ``sequence``, the paper's equations (1 / |y| inside, then the
     mean over the batch). The students adopt the teacher's saved template, as the paper copies it
     into the student directories (``model.adopt_teacher_template``).
-  * ``mini`` / ``smoke`` sized variants are ``dataclasses.replace`` of these (distill.pipeline).
+  * ``mini`` / ``smoke`` sized variants are ``dataclasses.replace`` of these (distill.experiment.pipeline).
 
 Model presets (``model_preset(name, vocab_size)``): ``tiny-teacher`` and ``tiny-student`` (about
 5:1 in parameters at the tiny tokenizer's vocabulary), ``qwen3-8b`` and ``qwen3-1.7b`` (the real
@@ -22,7 +22,8 @@ from __future__ import annotations
 
 import dataclasses
 
-from distill.config import (
+from distill.qwen3.config import Qwen3Config
+from distill.training.config import (
     CheckpointConfig,
     DataConfig,
     GKDConfig,
@@ -33,7 +34,6 @@ from distill.config import (
     SamplingConfig,
     TrainConfig,
 )
-from distill.qwen3_config import Qwen3Config
 
 __all__ = ["tiny", "paper_teacher_sft", "paper_gkd", "paper_rl", "build_preset", "RUN_PRESETS",
            "MODEL_PRESETS", "model_preset"]
@@ -55,7 +55,7 @@ MODEL_PRESETS = tuple(_MODEL_SHAPES)
 
 
 def model_preset(name: str, vocab_size: int | None = None):
-    """``distill.model.Qwen3Config`` for a model preset; ``vocab_size`` defaults to Qwen3's 151,936."""
+    """``distill.qwen3.model.Qwen3Config`` for a model preset; ``vocab_size`` defaults to Qwen3's 151,936."""
     if name not in _MODEL_SHAPES:
         raise ValueError(f"unknown model preset {name!r} (known: {list(MODEL_PRESETS)})")
     shape = dict(_MODEL_SHAPES[name])

@@ -6,17 +6,17 @@ What it prints (and returns as a dict):
      config.json; no tensor is read).
   2. The planned FSDP2 layout: one unit per decoder block plus the root unit (embedding, final
      norm and, tied or not, the LM head), with each unit's parameters and per-rank shard.
-  3. A memory plan per GPU: every tensor the run holds (distill/trainer.py's setup and phases), one
+  3. A memory plan per GPU: every tensor the run holds (distill/training/trainer.py's setup and phases), one
      named line each, with the phases of the run it is live in. A phase's total is the sum of its
      lines; the plan's total is the largest phase, the peak (``train`` unless noted).
 
-Precision regimes (``distill.run_setup.compute_dtype``; e = the compute dtype's bytes): ``bf16`` =
+Precision regimes (``distill.training.run_setup.compute_dtype``; e = the compute dtype's bytes): ``bf16`` =
 several GPUs, FSDP2 with bf16 parameters (``param_dtype``) over fp32 shards; ``autocast`` = one
 GPU, fp32 weights under torch.autocast(bf16); ``fp32`` = the CPU. Keys named ``*_bf16`` hold e
 bytes per element (fp32 on the CPU). N = parameters, W = world size, L / H / I / V = the
 student's layers / hidden / MLP size / vocabulary, K = the teacher's hidden size, P =
 ``prompt_tokens``, M = new tokens (``sampling.max_new_tokens``; SFT ``data.max_answer_tokens``; GKD
-the larger), T = P + M rounded up to a multiple of 64 (``distill.data.collate``), micro = the
+the larger), T = P + M rounded up to a multiple of 64 (``distill.training.data.collate``), micro = the
 per-rank micro-batch, rows = the per-rank batch (all of a rank's on-policy rows in ONE generate).
 
 Phases: setup ``load_teacher``, ``load_student``; per step ``gather`` (the inference copy's
@@ -52,7 +52,7 @@ forward and loss), ``backward``, ``optimizer``. Lines:
     (every step phase; one entry planned: a run whose (rows, bucket) varies keeps up to the pool's
     4 entries). ``rollout_prefill_activations`` (``generate``): one prefill layer's MLP
     intermediates, 4 x rows x P x I x e. ``rollout_cpu_weight_copies`` (CPU; ``generate``): the
-    transposed weights of the cached CPU decode (distill/model.py deviation 3), 4 x (block linear
+    transposed weights of the cached CPU decode (distill/qwen3/model.py deviation 3), 4 x (block linear
     weights + V H).
   * ``teacher_bf16``: e N_T replicated, / W with ``model.teacher_fsdp``; every phase. With
     teacher_fsdp the teacher is loaded on the CPU and sharded onto the device unit by unit:
@@ -83,7 +83,7 @@ Measured (tests/test_memory_plan.py measures the constants afresh and the plan a
     ``torch.autograd.graph.saved_tensors_hooks`` sees in one training forward of tiny-student
     (Qwen3-1.7B's shape ratios: q heads x head_dim = H, kv = H / 2, I = 3 H), parameters and
     autocast's weight casts left out, 2 x 256 tokens (1 x 64 gives the same):
-        python -c "from distill.dryrun import measure_activations as m; \\
+        python -c "from distill.training.dryrun import measure_activations as m; \\
                    print([m('tiny-student', r) for r in ('bf16', 'autocast', 'fp32')])"
     -> bf16 55.44 + 8.19, autocast 65.44 + 12.19, fp32 96.44 + 12.19 (autocast on the CPU's op
     lists). Qwen3-8B's ratios (kv = H / 4) measure 52.84 in bf16: its lines are 5 % conservative.
@@ -106,12 +106,12 @@ import os
 
 import torch
 
-from distill.config import RunConfig
-from distill.data import collate
-from distill.methods import method
-from distill.model import CausalLM, Qwen3Config
-from distill.presets import MODEL_PRESETS, model_preset
-from distill.run_setup import compute_dtype
+from distill.qwen3.model import CausalLM, Qwen3Config
+from distill.training.config import RunConfig
+from distill.training.data import collate
+from distill.training.methods import method
+from distill.training.presets import MODEL_PRESETS, model_preset
+from distill.training.run_setup import compute_dtype
 from losses.fused import default_chunk_size
 from rollout import cache_bucket, resolve_cuda_graph
 
@@ -150,7 +150,7 @@ def _meta_model(config: Qwen3Config) -> CausalLM:
 
 
 def fsdp_layout(config: Qwen3Config) -> list[tuple[str, int]]:
-    """[(unit name, parameter count)] as ``distill.distributed`` shards the model: one unit per
+    """[(unit name, parameter count)] as ``distill.training.distributed`` shards the model: one unit per
     decoder block, then the root (embedding + final norm + LM head)."""
     model = _meta_model(config)
     units = [(f"layers.{i}", sum(p.numel() for p in block.parameters())) for i, block in enumerate(model.layers)]
@@ -202,7 +202,7 @@ def estimate(cfg: RunConfig, *, world_size: int = 8, prompt_tokens: int = 1024, 
                   "mixed": max(cfg.sampling.max_new_tokens, cfg.data.max_answer_tokens)}[m.on_policy]
     seq = prompt_tokens + new_tokens  # a training row
     multiple = inspect.signature(collate).parameters["multiple"].default
-    seq_train = -(-seq // multiple) * multiple  # distill.data.collate pads a micro-batch to a multiple of 64
+    seq_train = -(-seq // multiple) * multiple  # distill.training.data.collate pads a micro-batch to a multiple of 64
     tokens = micro * seq_train
     supervised = micro * (new_tokens if cfg.train.completion_only_loss else seq - 1)
 
@@ -317,7 +317,7 @@ def dry_run(cfg: RunConfig, *, world_size: int = 8, prompt_tokens: int = 1024, p
     shown = units if len(units) <= 6 else units[:2] + [("...", None)] + units[-2:]
     for name, n in shown:
         p(f"  {name:<44s}" + ("" if n is None else f" {n / 1e6:10.2f} M  ({n / world_size / 1e6:.2f} M per rank)"))
-    p("per-GPU memory plan (GiB; each line with the phases it is live in, distill/dryrun.py):")
+    p("per-GPU memory plan (GiB; each line with the phases it is live in, distill/training/dryrun.py):")
     for k, v in est["memory_gib"].items():
         phases = est["phases"][k]
         where = ("every step phase" if tuple(phases) == _STEP else "every phase" if tuple(phases) == PHASES

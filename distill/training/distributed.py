@@ -32,6 +32,7 @@ Contract:
 from __future__ import annotations
 
 import datetime
+import gc
 import os
 from dataclasses import dataclass
 
@@ -43,7 +44,7 @@ __all__ = ["Dist", "setup", "teardown", "shard_model", "fsdp_units", "set_grad_s
            "resume_state_dict", "load_resume_state_dict", "export_state_dict", "broadcast_object",
            "any_rank", "DEFAULT_TIMEOUT_MINUTES"]
 
-DEFAULT_TIMEOUT_MINUTES = 60.0  # distill.config.DistConfig.timeout_minutes
+DEFAULT_TIMEOUT_MINUTES = 60.0  # distill.training.config.DistConfig.timeout_minutes
 
 
 @dataclass(frozen=True)
@@ -82,7 +83,10 @@ def setup(device: str | None = None, timeout_minutes: float = DEFAULT_TIMEOUT_MI
 
 
 def teardown() -> None:
+    """Destroy the process group, after a garbage collection: FSDP modules live in reference
+    cycles, and one freed after its process group is gone can abort the process at exit."""
     if dist.is_initialized():
+        gc.collect()
         dist.destroy_process_group()
 
 

@@ -1,6 +1,6 @@
 """Where a planner's answer loss sits: teacher-forced cross-entropy of each trajectory digit.
 
-``python -m distill.digits --checkpoint CKPT --data DIR [--split val] [--limit 64]``
+``python -m distill.evaluation.digits --checkpoint CKPT --data DIR [--split val] [--limit 64]``
 
 For every example of the split, the checkpoint scores the ground-truth answer (teacher forcing, as
 in SFT) and each answer token's negative log-likelihood is attributed by what it spells: a digit of
@@ -13,8 +13,8 @@ part of y but not its tenths with Qwen's one-digit number pieces (BENCHMARKS.md,
 Attribution is by characters: a token counts when the digits it decodes to all belong to one
 coordinate of the ``Trajectory:`` list and it spells nothing else but that number's decimal point.
 Its kind is ``int`` (integer digits only, one or several), ``tenths``, ``hundredths`` (tokenizers
-that split digits, as Qwen3's and ``distill.tokenizer``'s default do), or ``fraction`` (a token such as
-``.07`` that spells both decimals: ``distill.tokenizer``'s ``numbers="decimal"``); anything else is
+that split digits, as Qwen3's and ``distill.qwen3.tokenizer``'s default do), or ``fraction`` (a token such as
+``.07`` that spells both decimals: ``distill.qwen3.tokenizer``'s ``numbers="decimal"``); anything else is
 ``other``. Columns print for the kinds that occur.
 """
 from __future__ import annotations
@@ -68,7 +68,7 @@ def _token_class(classes: dict, pos: int, piece: str) -> tuple[int, int, int] | 
 @torch.no_grad()
 def digit_losses(model, tokenizer, examples, *, batch_size: int = 8) -> dict:
     """Sums and counts of answer-token NLL per (waypoint, coordinate, digit kind) and ``other``."""
-    from distill.data import collate
+    from distill.training.data import collate
 
     total, count = np.zeros((6, 2, len(KINDS))), np.zeros((6, 2, len(KINDS)))
     other = [0.0, 0]
@@ -100,16 +100,16 @@ def _mean(total, count):
 
 
 def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(prog="python -m distill.digits", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m distill.evaluation.digits", description=__doc__.split("\n")[0])
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--data", required=True)
     p.add_argument("--split", default="val")
     p.add_argument("--limit", type=int, default=64, help="first N examples of the split (default 64)")
     args = p.parse_args(argv)
 
-    from distill.data import load_examples
-    from distill.model import CausalLM
-    from distill.tokenizer import load_tokenizer
+    from distill.qwen3.model import CausalLM
+    from distill.qwen3.tokenizer import load_tokenizer
+    from distill.training.data import load_examples
     from planning_eval.layout import split_file
 
     model = CausalLM.from_pretrained(args.checkpoint).eval()

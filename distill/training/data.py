@@ -3,14 +3,14 @@
 Contract:
   * ``load_examples(path, tokenizer, max_prompt_tokens, max_answer_tokens)`` reads JSONL lines
     ``{"token": ..., "messages": [system, user, assistant]}`` (``token`` optional in real files),
-    renders each with the tokenizer's chat template (``distill.chat``; thinking disabled) and
+    renders each with the tokenizer's chat template (``distill.qwen3.chat``; thinking disabled) and
     returns ``Example``s: ``prompt_ids`` = the tokens of the prompt with the generation prompt,
     ``apply_chat_template(messages[:-1], add_generation_prompt=True, enable_thinking=False)``; under
     ``qwen3_nothink`` that is
     ``<|im_start|>system\\n{S}<|im_end|>\\n<|im_start|>user\\n{U}<|im_end|>\\n<|im_start|>assistant\\n``
     (``qwen3`` adds ``<think>\\n\\n</think>\\n\\n``). ``answer_ids`` = every token the template writes
     after it for the assistant turn, ``{A}<|im_end|>\\n``: all of it supervised, the ``\\n`` after the
-    stop token included, as LLaMA-Factory and TRL label it (``distill.chat`` says why a sampled row,
+    stop token included, as LLaMA-Factory and TRL label it (``distill.qwen3.chat`` says why a sampled row,
     which stops at ``<|im_end|>``, has no such ``\\n``).
   * A prompt or answer over its limit raises ValueError naming the example; nothing is truncated.
   * ``collate(prompts, completions, pad_id)`` builds the training layout: each row is its prompt
@@ -80,7 +80,7 @@ def read_messages(path: str | os.PathLike) -> list[dict]:
 
 def render(tokenizer, messages: list[dict]) -> tuple[str, str]:
     """(prompt text with the generation prompt, full text) by the tokenizer's chat template,
-    thinking disabled (``distill.chat``)."""
+    thinking disabled (``distill.qwen3.chat``)."""
     prompt = tokenizer.apply_chat_template(messages[:-1], tokenize=False, add_generation_prompt=True,
                                            enable_thinking=False)
     full = tokenizer.apply_chat_template(messages, tokenize=False, enable_thinking=False)

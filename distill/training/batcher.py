@@ -12,7 +12,7 @@ Rules (docs/method.md, "On-policy and ground-truth rows (lambda)"):
      do not depend on the world size.
   3. Mixing ``fraction``: exactly round(lmbda * B) rows of every global batch are on-policy, chosen
      by a permutation seeded by (seed, step).
-  4. ``on_policy`` (the method's entry in distill/methods.py): ``"never"`` (sft), ``"always"`` (rl)
+  4. ``on_policy`` (the method's entry in distill/training/methods.py): ``"never"`` (sft), ``"always"`` (rl)
      or ``"mixed"`` (gkd: rules 2-3).
   5. Ranks get contiguous, disjoint slices of B / world rows, split into micro-batches of the
      per-rank size (``TrainConfig.layout``).

@@ -4,11 +4,11 @@
   1. NFC normalisation and Qwen2/3's pre-tokenizer regex (letters, single digits ``\\p{N}``, punctuation runs,
      newlines), so every digit is its own token (``numbers="digits"``), or the same regex with a number cut into its
      integer digits and its point with two decimals (``numbers="decimal"``: ``12`` ``.48``, each of which BPE
-     can merge into one token; the miniature's choice, see distill/pipeline.py), then byte-level mapping (no
+     can merge into one token; the miniature's choice, see distill/experiment/pipeline.py), then byte-level mapping (no
      unknown characters);
   2. BPE merges on the training texts up to ``vocab_size`` (the 256 bytes always included);
   3. the special tokens ``<|endoftext|>`` (pad), ``<|im_start|>``, ``<|im_end|>`` (EOS), ``<think>``,
-     ``</think>``, and a chat template of ``distill.chat`` (``qwen3_nothink``, the paper's plain ChatML,
+     ``</think>``, and a chat template of ``distill.qwen3.chat`` (``qwen3_nothink``, the paper's plain ChatML,
      by default; or ``qwen3``, Qwen3's stock form with an empty think block).
 ``save_tokenizer`` writes it so ``transformers.AutoTokenizer.from_pretrained(dir)`` loads it
 (tokenizer.json; the chat template both in tokenizer_config.json, where real Qwen3 checkpoints keep
@@ -24,8 +24,8 @@ import shutil
 import tempfile
 from typing import Iterable
 
-from distill.chat import CHAT_TEMPLATES, ChatTemplateError, set_chat_template, template_kind
-from distill.qwen3_config import read_config_json, refuse_auto_map
+from distill.qwen3.chat import CHAT_TEMPLATES, ChatTemplateError, set_chat_template, template_kind
+from distill.qwen3.config import read_config_json, refuse_auto_map
 
 __all__ = ["SPECIAL_TOKENS", "train_tokenizer", "save_tokenizer", "load_tokenizer",
            "model_vocab_size",
@@ -44,7 +44,7 @@ NUMBER_SPLITS = {"digits": _QWEN_SPLIT, "decimal": _DECIMAL_SPLIT}
 def train_tokenizer(texts: Iterable[str], vocab_size: int = 1024, numbers: str = "digits",
                     chat_template: str = "qwen3_nothink"):
     """Train the BPE on ``texts``; returns a ``transformers.PreTrainedTokenizerFast`` with the chat
-    template ``chat_template`` (``distill.chat.CHAT_TEMPLATES``), EOS ``<|im_end|>`` and pad ``<|endoftext|>``.
+    template ``chat_template`` (``distill.qwen3.chat.CHAT_TEMPLATES``), EOS ``<|im_end|>`` and pad ``<|endoftext|>``.
 
     ``numbers``: ``"digits"`` (Qwen's rule, every digit its own piece) or ``"decimal"`` (a number's
     integer digits are one piece and its decimal point with the next two digits another, so BPE can give
@@ -113,10 +113,10 @@ def load_tokenizer(path: str | os.PathLike):
     """``AutoTokenizer`` from a model directory; raises ValueError when it has no chat template.
 
     Before transformers opens the folder, its config.json (when there is one) must be a Qwen3 one
-    and neither it nor tokenizer_config.json may carry an ``auto_map`` (``distill.qwen3_config.
+    and neither it nor tokenizer_config.json may carry an ``auto_map`` (``distill.qwen3.config.
     refuse_auto_map``), and transformers is told ``trust_remote_code=False``, so no code shipped in
     the folder runs and no prompt asks whether to run it. The chat template must finish rendering
-    the probe chats (``distill.chat.template_kind``; a ValueError naming the folder otherwise)."""
+    the probe chats (``distill.qwen3.chat.template_kind``; a ValueError naming the folder otherwise)."""
     from transformers import AutoTokenizer
 
     path = os.fspath(path)

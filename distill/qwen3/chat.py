@@ -10,7 +10,7 @@ Two templates (``data.chat_template``):
   A real Qwen3 tokenizer keeps its own stock template under this choice; a tokenizer trained here
   gets ``QWEN3_TEMPLATE``, which renders system / user / assistant chats the same way.
 
-Rules (``distill.run_setup``):
+Rules (``distill.training.run_setup``):
   1. SFT runs render with the configured template; it is set on the tokenizer, so every checkpoint
      saves it (``chat_template.jinja`` and ``tokenizer_config.json``) and
      ``transformers.AutoTokenizer`` renders exactly what was trained.

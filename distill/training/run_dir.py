@@ -1,6 +1,6 @@
 """The run directory: what a training run may find in ``--out`` and what it does about it.
 
-Rules (``distill.trainer.train`` applies them on rank 0 before anything is written):
+Rules (``distill.training.trainer.train`` applies them on rank 0 before anything is written):
   1. A directory that already holds a run (``epoch_*`` / ``step_*`` checkpoints, a non-empty
      ``metrics.jsonl``) is refused without ``--resume``; the message names what is there and the two
      ways on (``--resume RUN``, another ``--out``). ``--overwrite`` removes that run's checkpoints and

@@ -4,10 +4,10 @@ Rules:
   1. A teacher (gkd, rl) must be an HF model directory (config.json + safetensors) carrying its
      tokenizer and chat template; its tokenizer is the run's, and so is its saved template, which
      must be of the kind ``data.chat_template`` names. A student directory's template must equal
-     it, unless ``model.adopt_teacher_template`` (``distill.chat`` rule 2).
-  1b. An SFT run renders with ``data.chat_template``, set on its tokenizer (``distill.chat`` rule 1).
-  2. The student is a model preset name (``distill.presets.MODEL_PRESETS``; vocabulary = the
-     teacher's, or for SFT a BPE trained on the training data by ``distill.tokenizer``) or a model
+     it, unless ``model.adopt_teacher_template`` (``distill.qwen3.chat`` rule 2).
+  1b. An SFT run renders with ``data.chat_template``, set on its tokenizer (``distill.qwen3.chat`` rule 1).
+  2. The student is a model preset name (``distill.training.presets.MODEL_PRESETS``; vocabulary = the
+     teacher's, or for SFT a BPE trained on the training data by ``distill.qwen3.tokenizer``) or a model
      directory with its own tokenizer, which must equal the teacher's.
   3. Teacher and student vocabulary sizes must match; the tokenizer must fit in the vocabulary.
   4. On ``--resume`` the student weights and tokenizer come from the checkpoint directory.
@@ -19,13 +19,13 @@ import os
 
 import torch
 
-from distill.chat import check_student_template, set_chat_template, template_kind
-from distill.config import RunConfig
-from distill.data import read_messages
-from distill.methods import method
-from distill.model import CausalLM
-from distill.presets import MODEL_PRESETS, model_preset
-from distill.tokenizer import check_same_tokenizer, load_tokenizer, model_vocab_size, train_tokenizer
+from distill.qwen3.chat import check_student_template, set_chat_template, template_kind
+from distill.qwen3.model import CausalLM
+from distill.qwen3.tokenizer import check_same_tokenizer, load_tokenizer, model_vocab_size, train_tokenizer
+from distill.training.config import RunConfig
+from distill.training.data import read_messages
+from distill.training.methods import method
+from distill.training.presets import MODEL_PRESETS, model_preset
 
 __all__ = ["is_model_dir", "is_model_preset", "resolve_tokenizer", "build_student", "load_teacher", "compute_dtype"]
 
@@ -35,7 +35,7 @@ def is_model_dir(path: str) -> bool:
 
 
 def is_model_preset(name: str) -> bool:
-    """A model preset name (a fresh model built from ``distill.presets``), not a directory."""
+    """A model preset name (a fresh model built from ``distill.training.presets``), not a directory."""
     return name in MODEL_PRESETS
 
 

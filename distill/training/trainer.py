@@ -1,9 +1,9 @@
-"""The training loop of every method in ``distill.methods`` (sft, gkd, rl), one function per phase.
+"""The training loop of every method in ``distill.training.methods`` (sft, gkd, rl), one function per phase.
 
 ``train(cfg)`` builds a ``Run`` (``setup``) and then, per optimizer step (the math and semantics:
 docs/method.md):
   1. ``plan``: the global batch, its on-policy rows (the method's rule: never / mixed / always) and
-     this rank's micro-batches; every row's rollout seed = f(seed, step, example) (distill.batcher).
+     this rank's micro-batches; every row's rollout seed = f(seed, step, example) (distill.training.batcher).
   2. ``rollout``: gather the student's full weights once into an inference copy (FSDP: one
      all-gather per unit; a bf16 copy under mixed precision; the student itself on fp32 CPU), then
      sample each on-policy row from its prompt in inference mode with the explicit sampling config.
@@ -17,7 +17,7 @@ docs/method.md):
      student forward, the method's fused loss on (hidden states, LM-head weight) with row i
      predicting token i+1, backward with gradient sync only on the last micro-batch. With
      ``train.overlap_teacher_prompts`` (CPU, off by default) the teacher's forward over the prompts
-     ran in a second thread during step 2 (``start_teacher_prompts``, distill/teacher_prompts.py),
+     ran in a second thread during step 2 (``start_teacher_prompts``, distill/training/teacher_prompts.py),
      and here it scores only the completions.
   5. ``optimizer_step``: the step's loss and the global gradient norm must be finite (else
      ``NonFiniteError``, before anything is applied), then clipping, AdamW and the linear schedule.
@@ -34,7 +34,7 @@ Deliberate deviations:
      ``rollout.generate`` call with one seed per row: each row's tokens are those of the row
      sampled alone, independent of the world size and micro-batching. Off, one seed per (step,
      rank) call: faster on GPU, not rank-invariant.
-  4. Training batches are right-padded (``distill.data.collate``): every row a valid prefix, so the
+  4. Training batches are right-padded (``distill.training.data.collate``): every row a valid prefix, so the
      model runs unmasked causal attention, ~7x faster on CPU than an explicit padding mask.
 """
 from __future__ import annotations
@@ -44,16 +44,19 @@ import json
 import math
 import os
 import time
+import traceback
 from dataclasses import dataclass
 
 import torch
 
 import losses
 import rollout
-from distill import distributed as dd
-from distill import teacher_prompts
-from distill.batcher import Batcher, Row, derive_seed
-from distill.checkpoint import (
+from distill.qwen3.model import CausalLM
+from distill.qwen3.tokenizer import eos_token_ids, load_tokenizer, pad_token_id, save_tokenizer
+from distill.training import distributed as dd
+from distill.training import teacher_prompts
+from distill.training.batcher import Batcher, Row, derive_seed
+from distill.training.checkpoint import (
     atomic_write_text,
     export_dtype,
     latest_checkpoint,
@@ -64,11 +67,10 @@ from distill.checkpoint import (
     save_training_checkpoint,
     write_run_config,
 )
-from distill.config import RunConfig, config_diff, format_config
-from distill.data import Example, collate, load_examples
-from distill.methods import LossInputs, Method, method
-from distill.model import CausalLM
-from distill.run_dir import (
+from distill.training.config import RunConfig, config_diff, format_config
+from distill.training.data import Example, collate, load_examples
+from distill.training.methods import LossInputs, Method, method
+from distill.training.run_dir import (
     check_data_fingerprint,
     check_out_dir,
     data_fingerprint,
@@ -77,8 +79,7 @@ from distill.run_dir import (
     metrics_source,
     prepare_run_dir,
 )
-from distill.run_setup import build_student, compute_dtype, is_model_preset, load_teacher, resolve_tokenizer
-from distill.tokenizer import eos_token_ids, load_tokenizer, pad_token_id, save_tokenizer
+from distill.training.run_setup import build_student, compute_dtype, is_model_preset, load_teacher, resolve_tokenizer
 
 __all__ = ["train", "main_entry", "linear_schedule", "NonFiniteError", "Run", "MicroBatch", "StepTotals"]
 
@@ -166,7 +167,7 @@ class Run:
     last_saved: str | None
     log: object
     save_dtype: torch.dtype  # of the checkpoints' model.safetensors (checkpoint.dtype)
-    lock: object = None  # rank 0: the run directory's DirectoryLock, held until ``train`` ends (distill.run_dir)
+    lock: object = None  # rank 0: the run directory's DirectoryLock (run_dir), held until ``train`` ends
 
 
 def _sync(device) -> float:
@@ -197,9 +198,9 @@ def _inference_copy(model: CausalLM, device, dtype) -> CausalLM:
 def _resume_checkpoint(cfg: RunConfig, resume: str | None) -> str | None:
     """The checkpoint that ``--resume`` names: ``resume`` itself when it is a checkpoint (one whose
     resume state is damaged is an error naming the damage), else the newest intact checkpoint of
-    the run directory ``resume``; rank 0 logs each newer one passed over and why (distill.checkpoint:
+    the run directory ``resume``; rank 0 logs each newer one passed over and why (distill.training.checkpoint:
     ``latest_checkpoint``, ``checkpoint_defect``)."""
-    from distill.checkpoint import checkpoint_defect, read_checkpoint_info
+    from distill.training.checkpoint import checkpoint_defect, read_checkpoint_info
 
     if not resume:
         return None
@@ -230,8 +231,8 @@ def _resume_checkpoint(cfg: RunConfig, resume: str | None) -> str | None:
 
 def _max_positions(source: str) -> tuple[int, str]:
     """(max_position_embeddings, where it was read) of a model preset or an HF model directory."""
-    from distill.presets import model_preset
-    from distill.qwen3_config import Qwen3Config
+    from distill.qwen3.config import Qwen3Config
+    from distill.training.presets import model_preset
 
     if is_model_preset(source):
         return model_preset(source).max_position_embeddings, f"model preset {source!r}"
@@ -291,7 +292,7 @@ def setup(cfg: RunConfig, *, resume: str | None = None, overwrite: bool = False,
     check_context_length(cfg, ckpt or cfg.model.student, m)
     log = print if d.is_main else (lambda *_: None)
     lock = None
-    if d.is_main:  # read-only checks, then the lock, then the first removal or write (distill.run_dir)
+    if d.is_main:  # read-only checks, then the lock, then the first removal or write (distill.training.run_dir)
         check_out_dir(cfg.out)
         lock = lock_run_dir(cfg.out)
     try:
@@ -357,7 +358,7 @@ def _setup_locked(cfg: RunConfig, d: dd.Dist, m: Method, dtype: torch.dtype, ckp
     sched = torch.optim.lr_scheduler.LambdaLR(optim, lambda s: linear_schedule(s, total, cfg.train.warmup_steps))
     start = 0
     save_dtype = export_dtype(cfg.checkpoint.dtype, cfg.model.student)
-    if ckpt:  # every rank its own shards and RNG; checkpoint.json checked against them and total (distill.checkpoint)
+    if ckpt:  # every rank its own shards and RNG; checkpoint.json checked against them and total (checkpoint)
         state = load_resume_state(ckpt, model=student, optim=optim, sched=sched, d=d, log=log, total=total)
         check_data_fingerprint(state["data_fingerprint"], fingerprint, allow_change=allow_data_change,
                                checkpoint=ckpt, log=log)
@@ -467,7 +468,7 @@ def normalisation(run: Run, batches: list[MicroBatch]) -> tuple[float | None, fl
 
 def start_teacher_prompts(run: Run, mbs: list[list[Row]]):
     """With ``train.overlap_teacher_prompts`` and a step that samples: the teacher's forward over each
-    micro-batch's prompts, started in a background thread (distill/teacher_prompts.py); else None."""
+    micro-batch's prompts, started in a background thread (distill/training/teacher_prompts.py); else None."""
     cfg = run.cfg
     if not (cfg.train.overlap_teacher_prompts and run.teacher is not None and any(r.on_policy for mb in mbs
                                                                                   for r in mb)):
@@ -563,7 +564,7 @@ def log_step(run: Run, rec: dict, bar, t_run: float) -> None:
 def save_checkpoints(run: Run, done: int, log) -> None:
     """``epoch_<k>`` at an epoch's end, ``step_<n>`` every ``checkpoint.every_steps`` and at the end
     (every rank: each writes its own shards; the model is written once, a second name of the same
-    step is hard links to the first; distill.checkpoint)."""
+    step is hard links to the first; distill.training.checkpoint)."""
     cfg, d, per_epoch = run.cfg, run.d, run.batcher.steps_per_epoch
     names = []
     if cfg.checkpoint.each_epoch and done % per_epoch == 0:
@@ -616,7 +617,7 @@ def train(cfg: RunConfig, *, resume: str | None = None, overwrite: bool = False,
     """Run training; returns the per-step metrics (on every rank, reduced over ranks).
 
     ``resume``: a checkpoint, or a run directory (its latest checkpoint). ``overwrite``: start over
-    in an ``out`` that holds a run, removing its checkpoints and metrics (logged; distill.run_dir).
+    in an ``out`` that holds a run, removing its checkpoints and metrics (logged; distill.training.run_dir).
     ``allow_data_change``: resume although the training file's fingerprint changed."""
     run = setup(cfg, resume=resume, overwrite=overwrite, allow_data_change=allow_data_change)
     try:
@@ -645,8 +646,12 @@ def _train_loop(run: Run) -> list[dict]:
 
 
 def main_entry(cfg: RunConfig, resume: str | None = None, **options) -> list[dict]:
-    """``train`` then tear the process group down (what train.py calls)."""
+    """``train`` then tear the process group down (what train.py calls). On an error the run's
+    frames are cleared first, so that ``teardown`` can free its FSDP modules before the group."""
     try:
         return train(cfg, resume=resume, **options)
+    except BaseException as e:
+        traceback.clear_frames(e.__traceback__)
+        raise
     finally:
         dd.teardown()

@@ -1,6 +1,6 @@
 """The main job end to end: the paper in miniature, from synthetic scenes to its Table 1, with seeds.
 
-``python -m distill.pipeline --recipe mini --out runs/mini`` (the README's ``make mini``) runs each
+``python -m distill.experiment --recipe mini --out runs/mini`` (the README's ``make mini``) runs each
 stage once (a second invocation reuses every finished stage that ran with the same values of the
 recipe fields it depends on, ``STAGE_FIELDS``, and on the same results of the stages it depends on,
 whose digests its marker records; it refuses a folder whose stages disagree on the fields, and runs
@@ -10,7 +10,7 @@ of its attempts).
 Stages are named ``<base>.<seed>`` (``gkd.s1``: the GKD student of student seed 1; ``teacher.t0``):
 
   1. ``data``: synthetic GPT-Driver scenes (``planning_eval.synthetic``): train / val / test.
-  2. ``tokenizer``: a Qwen-style byte-level BPE trained on the training split (``distill.tokenizer``),
+  2. ``tokenizer``: a Qwen-style byte-level BPE trained on the training split (``distill.qwen3.tokenizer``),
      numbers cut into their integer digits and a two-decimal fraction token (``.07``;
      ``tokenizer_numbers``): models trained from scratch on a CPU learn a waypoint's fraction as one
      token, where Qwen's one-token-per-digit split left the tenths unlearnt (BENCHMARKS.md, teacher probe).
@@ -39,7 +39,7 @@ Stages are named ``<base>.<seed>`` (``gkd.s1``: the GKD student of student seed 
      (``gkd_long.s<k>``: the teacher's examples and epochs at the students' learning rate, from the
      seed's warm-up), and each method at the
      other learning rates of ``lr_sweep`` (``<method>_lr.s<k>.lr<value>``), chosen on val.
- 11. ``report``: ``report.md``, ``report.json``, figures (``distill.report``): every row as mean,
+ 11. ``report``: ``report.md``, ``report.json``, figures (``distill.experiment.report``): every row as mean,
      standard deviation and range over the seeds, per-seed rows, the paper's three findings computed.
 
 What a seed covers: student seed k sets the student's random initialisation (weights seed
@@ -56,7 +56,7 @@ values (``_train_config``), so every run of a pipeline is an ordinary ``train.py
 ``run_config.json`` says how it ran.
 
 Workers: ``--workers N`` runs up to N stages at once, each in a child process
-(``python -m distill.pipeline --only STAGE``) with ``threads // N`` torch threads (and
+(``python -m distill.experiment --only STAGE``) with ``threads // N`` torch threads (and
 ``OMP_WAIT_POLICY=PASSIVE`` unless set): on a small CPU the tiny models scale poorly with threads,
 so two one-thread stages finish sooner than one two-thread stage after another. The first
 teacher is the exception (``Node.solo``): it is the critical path (every distilled student waits for
@@ -89,7 +89,7 @@ from pathlib import Path
 import torch
 
 __all__ = ["Recipe", "RECIPES", "STAGES", "STAGE_FIELDS", "run_pipeline", "main", "ROW_NAMES", "STUDENT_ROWS",
-           "constant_velocity_metrics", "stage_graph", "Node"]
+           "stage_graph", "Node"]
 
 ROW_NAMES = ("teacher", "gkd", "rl", "sft_student", "student_init", "constant_velocity")
 STUDENT_ROWS = ("gkd", "rl", "sft_student", "student_init")  # the rows with one value per student seed
@@ -108,10 +108,10 @@ class Recipe:
     data_seed: int = 0
     max_objects: int = 32
     tokenizer_vocab: int = 1024
-    # how the BPE cuts numbers (distill.tokenizer): "decimal" gives each two-decimal fraction one token. With
+    # how the BPE cuts numbers (distill.qwen3.tokenizer): "decimal" gives each two-decimal fraction one token. With
     # Qwen's one-digit pieces the tiny teacher never learnt the tenths of a waypoint (BENCHMARKS.md, teacher probe)
     tokenizer_numbers: str = "decimal"
-    chat_template: str = "qwen3_nothink"  # the paper's (distill.chat); every stage renders with it
+    chat_template: str = "qwen3_nothink"  # the paper's (distill.qwen3.chat); every stage renders with it
     # normalisation of the gkd and rl losses (train.loss_norm; the SFT stages keep "global")
     distill_loss_norm: str = "global"
     teacher_model: str = "tiny-teacher"
@@ -331,8 +331,8 @@ def _rel(out: Path, path) -> str:
 def _train_config(recipe: Recipe, method: str, *, data: Path, out: Path, student: str, teacher: str | None,
                   epochs: int, lr: float, max_steps: int | None, max_examples: int | None,
                   group_by_length: bool = False, seed: int = 0):
-    from distill import methods
-    from distill.presets import tiny
+    from distill.training import methods
+    from distill.training.presets import tiny
 
     cfg = tiny(method, student=student, teacher=teacher)
     distilled = methods.method(method).needs_teacher
@@ -350,8 +350,8 @@ def _train_config(recipe: Recipe, method: str, *, data: Path, out: Path, student
 
 
 def _train(cfg) -> None:
-    from distill.checkpoint import latest_checkpoint
-    from distill.trainer import train
+    from distill.training.checkpoint import latest_checkpoint
+    from distill.training.trainer import train
 
     resume = cfg.out if latest_checkpoint(cfg.out) else None
     # an unfinished stage without a checkpoint left nothing worth keeping: start it over (logged)
@@ -360,7 +360,7 @@ def _train(cfg) -> None:
 
 def _sweep(recipe: Recipe, out: Path, data: Path, name: str, run_dir: Path, log) -> dict:
     """Every checkpoint of ``run_dir`` on val; returns the table and the chosen one (paths relative to ``out``)."""
-    from distill.evaluate import evaluate_checkpoint
+    from distill.evaluation.evaluate import evaluate_checkpoint
 
     rows = []
     for ckpt in _checkpoints(run_dir):
@@ -391,19 +391,8 @@ def _choose(rows: list[dict]) -> dict:
             "best_format_error_rate": best["format_error_rate"]}
 
 
-def constant_velocity_metrics(data: Path, split: str) -> dict:
-    """``planning_eval.metrics.score`` of the constant-velocity baseline on every frame of ``split``."""
-    from planning_eval import baselines, layout, load_ground_truth, load_info, load_messages
-    from planning_eval.metrics import score
-
-    tokens = [r["token"] for r in load_messages(layout.split_file(data, split))]
-    records = load_info(layout.info_file(data))
-    return score(baselines.predict("constant_velocity", records, tokens),
-                 load_ground_truth(layout.gt_dir(data, split, must_exist=True), tokens=tokens), tokens=tokens)
-
-
 def _num_params(ckpt) -> int:
-    from distill.model import CausalLM, Qwen3Config
+    from distill.qwen3.model import CausalLM, Qwen3Config
 
     with torch.device("meta"):
         return CausalLM(Qwen3Config.from_json(ckpt)).num_parameters()
@@ -435,7 +424,7 @@ def stage_graph(recipe: Recipe, out: Path, log=print) -> list[Node]:
         max_objects=recipe.max_objects)})
 
     def make_tokenizer(r):
-        from distill.tokenizer import save_tokenizer, train_tokenizer
+        from distill.qwen3.tokenizer import save_tokenizer, train_tokenizer
 
         texts = [m["content"] for row in load_messages(layout.split_file(data, "train")) for m in row["messages"]]
         tok = train_tokenizer(texts, recipe.tokenizer_vocab, numbers=recipe.tokenizer_numbers,
@@ -446,10 +435,10 @@ def stage_graph(recipe: Recipe, out: Path, log=print) -> list[Node]:
 
     def random_init(role: str, preset: str, weights_seed: int, tag: str) -> str:
         """A randomly initialised model directory (deterministic: rewritten identically on a retry)."""
-        from distill.checkpoint import save_checkpoint
-        from distill.model import CausalLM
-        from distill.presets import model_preset
-        from distill.tokenizer import load_tokenizer, model_vocab_size
+        from distill.qwen3.model import CausalLM
+        from distill.qwen3.tokenizer import load_tokenizer, model_vocab_size
+        from distill.training.checkpoint import save_checkpoint
+        from distill.training.presets import model_preset
 
         path = out / "init" / f"{role}.{tag}"
         if not (path / "model.safetensors").is_file():
@@ -504,7 +493,7 @@ def stage_graph(recipe: Recipe, out: Path, log=print) -> list[Node]:
 
     # test split: the teachers, then each seed's students
     def test_rows(r, names: dict[str, str]) -> dict:
-        from distill.evaluate import evaluate_checkpoint
+        from distill.evaluation.evaluate import evaluate_checkpoint
 
         rows = {}
         for row, ckpt in names.items():
@@ -530,7 +519,7 @@ def stage_graph(recipe: Recipe, out: Path, log=print) -> list[Node]:
     # closed loop
     if recipe.closed_loop_episodes:
         def drive(planners: dict) -> dict:
-            from distill.closed_loop import ModelPlanner
+            from distill.evaluation.closed_loop import ModelPlanner
             from planning_eval import closed_loop as sim
 
             episodes = synthetic.generate_episodes(recipe.closed_loop_episodes, recipe.closed_loop_seed,
@@ -701,7 +690,7 @@ def _run_pipeline_locked(recipe: Recipe, out: Path, log, stop_after: str | None,
     wall = _add_wall(out, time.perf_counter() - t0)
     if stop_after is not None and stop_after != "report":
         return results
-    from distill.report import write_report
+    from distill.experiment.report import write_report
 
     report = write_report(out, recipe, results, wall_seconds=wall)
     log(f"report: {out / 'report.md'}")
@@ -748,7 +737,7 @@ def _run_parallel(recipe: Recipe, out: Path, nodes: list[Node], log, workers: in
                 pending.remove(node)
                 n_threads = threads if node.solo else child_threads
                 log_path = out / "logs" / f"{node.name}.log"
-                cmd = [sys.executable, "-m", "distill.pipeline", "--out", str(out), "--only", node.name,
+                cmd = [sys.executable, "-m", "distill.experiment", "--out", str(out), "--only", node.name,
                        "--threads", str(n_threads)]
                 with open(log_path, "a") as f:
                     running[node.name] = (subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT,
@@ -797,7 +786,7 @@ def _run_one(out: Path, name: str, log) -> dict:
 
 
 def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(prog="python -m distill.pipeline", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m distill.experiment", description=__doc__.split("\n")[0])
     p.add_argument("--recipe", choices=sorted(RECIPES), default="mini")
     p.add_argument("--out", required=True)
     p.add_argument("--stop-after", choices=STAGES, default=None,
@@ -833,6 +822,3 @@ def main(argv=None) -> dict:
                                                                        if lr != recipe.student_lr))
     return run_pipeline(recipe, args.out, stop_after=args.stop_after, workers=args.workers, threads=args.threads)
 
-
-if __name__ == "__main__":
-    main()

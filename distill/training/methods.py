@@ -6,7 +6,7 @@ Each ``Method`` says:
   * ``needs_teacher``: whether the run loads a teacher (and scores every micro-batch with it);
   * ``on_policy``: which rows of a global batch the student samples itself: ``"never"`` (every row
     keeps its dataset answer), ``"mixed"`` (the ``gkd.lmbda`` share, by ``gkd.mixing``: TRL's coin or a
-    fixed fraction; distill.batcher) or ``"always"``;
+    fixed fraction; distill.training.batcher) or ``"always"``;
   * ``loss``: the fused loss on (hidden states, LM-head weights) of the step's micro-batch, with
     row i predicting token i+1; it returns the loss and the step's diagnostics under one set of
     names, ``METRICS``: ``entropy`` (the student's mean entropy on the supervised tokens) and

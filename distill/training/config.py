@@ -1,7 +1,7 @@
 """Typed run configuration: one frozen dataclass per component, composed into ``RunConfig``.
 
 Contract (docs/interfaces.md):
-  * Presets (``distill.presets``) are plain functions returning a ``RunConfig``; variants are made
+  * Presets (``distill.training.presets``) are plain functions returning a ``RunConfig``; variants are made
     with ``dataclasses.replace``.
   * ``apply_overrides(cfg, ["--train.lr=5e-5", ...])`` parses each value against the field's type
     (bool, int, float, str, Literal[...] choices, tuple[...], Optional[...]); an unknown section/field
@@ -32,7 +32,7 @@ __all__ = [
     "apply_overrides", "to_dict", "from_dict", "format_config", "config_diff", "field_docs", "describe",
 ]
 
-METHODS = ("sft", "gkd", "rl")  # the keys of distill.methods.METHODS (tests/test_config.py checks it)
+METHODS = ("sft", "gkd", "rl")  # the keys of distill.training.methods.METHODS (tests/test_config.py checks it)
 
 
 def _check_choice(section: str, name: str, value: Any, choices: tuple) -> None:
@@ -61,7 +61,7 @@ def _check_literals(section: str, obj) -> None:
 @dataclass(frozen=True)
 class ModelConfig:
     """Which models to train / distil from. ``student`` and ``teacher`` are an HF model directory
-    or a model preset name (``distill.presets.MODEL_PRESETS``); the teacher must be a directory."""
+    or a model preset name (``distill.training.presets.MODEL_PRESETS``); the teacher must be a directory."""
 
     student: str = "tiny-student"
     """The model trained: a model preset name (a fresh model) or an HF model directory."""
@@ -102,13 +102,13 @@ class DataConfig:
     shuffle: bool = True
     """Visit each epoch's examples in a seeded permutation (else in file order)."""
     group_by_length: bool = False
-    """Batches of similar prompt + answer length (distill/batcher.py rule 7; HF's option of that name)."""
+    """Batches of similar prompt + answer length (distill/training/batcher.py rule 7; HF's option of that name)."""
     tokenizer_vocab_size: int = 1024
     """Vocabulary of the BPE trained for a preset model (real checkpoints bring their tokenizer)."""
     tokenizer_numbers: Literal["digits", "decimal"] = "digits"
-    """How that BPE cuts numbers: digits (Qwen's, one per digit) or decimal (``12`` ``.48``; distill/tokenizer.py)."""
+    """How that BPE cuts numbers: digits (Qwen's, one per digit) or decimal (``12`` ``.48``; qwen3.tokenizer)."""
     chat_template: Literal["qwen3_nothink", "qwen3"] = "qwen3_nothink"
-    """qwen3_nothink: the paper's plain ChatML; qwen3: Qwen3's stock template, thinking off (distill/chat.py)."""
+    """qwen3_nothink: the paper's plain ChatML; qwen3: Qwen3's stock template, thinking off (distill/qwen3/chat.py)."""
 
     def __post_init__(self) -> None:
         _check_literals("data", self)
@@ -149,7 +149,7 @@ class TrainConfig:
     """Rows per chunk of the fused losses."""
     overlap_teacher_prompts: bool = False
     """gkd/rl on the CPU: the teacher's forward over the step's prompts runs in a second thread during the
-    rollout, and afterwards only the completions go through it (distill/teacher_prompts.py). The teacher's
+    rollout, and afterwards only the completions go through it (distill/training/teacher_prompts.py). The teacher's
     floats change by reduction order (~1e-6), hence off by default; needs an unsharded teacher."""
 
     def __post_init__(self) -> None:
@@ -245,7 +245,7 @@ class SamplingConfig:
 
 @dataclass(frozen=True)
 class CheckpointConfig:
-    """What the run writes into ``out`` (distill/checkpoint.py)."""
+    """What the run writes into ``out`` (distill/training/checkpoint.py)."""
 
     every_steps: int = 0
     """Also write RUN/step_<n>/ every N steps (0: off)."""
@@ -265,7 +265,7 @@ class CheckpointConfig:
 
 @dataclass(frozen=True)
 class DistConfig:
-    """The process group under torchrun (distill/distributed.py)."""
+    """The process group under torchrun (distill/training/distributed.py)."""
 
     timeout_minutes: float = 60.0
     """Timeout of the process group's collectives (init_process_group), the waits around a checkpoint
@@ -295,7 +295,7 @@ class RunConfig:
     """One training run: the method, its seed and output folder, and one section per component."""
 
     method: str = "sft"
-    """One of the methods of distill/methods.py: sft, gkd, rl."""
+    """One of the methods of distill/training/methods.py: sft, gkd, rl."""
     seed: int = 42
     """Seeds the data order, the coins and every rollout (with the step and the example)."""
     out: str = ""
@@ -315,7 +315,7 @@ class RunConfig:
 
     def validate_for_training(self) -> None:
         """Cross-field checks that only matter once a run starts."""
-        from distill.methods import method
+        from distill.training.methods import method
 
         if not self.data.path:
             raise ValueError("data.path is empty: pass --data DIR")

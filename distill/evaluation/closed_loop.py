@@ -2,8 +2,8 @@
 
 ``ModelPlanner(checkpoint)`` is a ``planning_eval.closed_loop`` planner: it renders each episode's
 ``[system, user]`` messages with the checkpoint's own chat template (the template it was trained
-with, ``distill.chat``) and answers all episodes of a tick with one batched greedy decode
-(``distill.evaluate.generate_answers``, ``rollout.generate``), so an episode's answers do not
+with, ``distill.qwen3.chat``) and answers all episodes of a tick with one batched greedy decode
+(``distill.evaluation.evaluate.generate_answers``, ``rollout.generate``), so an episode's answers do not
 depend on the other episodes of the batch (the sampler is batch invariant on CPU fp32).
 
 ``closed_loop(...)`` runs one planner (a checkpoint, a baseline or the expert replay) on
@@ -61,10 +61,10 @@ class ModelPlanner:
                  first_messages: list[list[dict]] | None = None):
         """``first_messages``: the first tick's messages, checked against the model's positions before
         the weights load (every tick's prompts are checked again before they are decoded)."""
-        from distill.evaluate import check_context_length
-        from distill.model import CausalLM
-        from distill.qwen3_config import Qwen3Config
-        from distill.tokenizer import load_tokenizer
+        from distill.evaluation.evaluate import check_context_length
+        from distill.qwen3.config import Qwen3Config
+        from distill.qwen3.model import CausalLM
+        from distill.qwen3.tokenizer import load_tokenizer
 
         if max_new_tokens < 1 or batch_size < 1:
             raise ValueError(f"max_new_tokens and batch_size must be >= 1, got {max_new_tokens}, {batch_size}")
@@ -85,7 +85,7 @@ class ModelPlanner:
                                                    enable_thinking=False) for m in messages]
 
     def __call__(self, messages: list[list[dict]]) -> list[str]:
-        from distill.evaluate import generate_answers
+        from distill.evaluation.evaluate import generate_answers
 
         prompts = self._prompts(messages)
         with torch.inference_mode():

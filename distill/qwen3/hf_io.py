@@ -1,4 +1,4 @@
-"""HF-directory checkpoint I/O for ``distill.model.CausalLM`` (safetensors; no transformers classes).
+"""HF-directory checkpoint I/O for ``distill.qwen3.model.CausalLM`` (safetensors; no transformers classes).
 
 Layout read: ``config.json`` plus either ``model.safetensors`` or shards listed in
 ``model.safetensors.index.json`` (``{"weight_map": {tensor name: shard file}}``).
@@ -9,7 +9,7 @@ Every file is written to a temp file in the target directory and moved into plac
 config.json is written last, so a directory with a config.json holds complete weights.
 
 Our module names differ from HF's only by the ``model.`` prefix on everything except ``lm_head``.
-Depends on the config type (``distill.qwen3_config``), never on ``distill.model``: the model imports
+Depends on the config type (``distill.qwen3.config``), never on ``distill.qwen3.model``: the model imports
 this module for ``CausalLM.from_pretrained`` / ``save_pretrained``, not the reverse.
 """
 from __future__ import annotations
@@ -22,7 +22,7 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import save_file
 
-from distill.qwen3_config import Qwen3Config
+from distill.qwen3.config import Qwen3Config
 from planning_eval.files import atomic_path
 
 __all__ = ["load_hf_checkpoint", "save_hf_checkpoint", "check_state_dict", "hf_name", "our_name"]

@@ -5,7 +5,7 @@
   * ``rows``: one per model and seed, ``{"name", "seed", "title", "params", "checkpoint", "n_frames",
     "n_parsed", "format_errors", "format_error_rate", "l2_per_step" (6 floats, m),
     "collision_per_step" ({method: 6 floats, %}), "stp3", "uniad"}`` for the names of
-    ``distill.pipeline.ROW_NAMES`` (the constant-velocity row has ``seed`` null);
+    ``distill.experiment.pipeline.ROW_NAMES`` (the constant-velocity row has ``seed`` null);
   * ``aggregate``: per name, each of ``METRICS`` as ``{"mean", "sd", "min", "max", "n", "values"}``
     over the seeds whose value exists (``n_missing``: seeds with no parsed frame);
   * ``closed_loop``: the same two levels for the closed-loop metrics (``CLOSED_METRICS``), with the
@@ -33,7 +33,8 @@ from pathlib import Path
 
 from planning_eval.files import atomic_path, atomic_write_text
 
-__all__ = ["write_report", "machine_info", "findings", "aggregate", "METRICS", "CLOSED_METRICS", "COLLAPSE_RATE"]
+__all__ = ["write_report", "constant_velocity_metrics", "machine_info", "findings", "aggregate", "METRICS",
+           "CLOSED_METRICS", "COLLAPSE_RATE"]
 
 _TITLES = {"teacher": "Teacher", "gkd": "GKD student", "rl": "RL student", "sft_student": "SFT student",
            "student_init": "Student before distillation", "constant_velocity": "Constant velocity",
@@ -595,9 +596,19 @@ def _machine_line(m: dict) -> str:
             "other digits for the same seeds.")
 
 
+def constant_velocity_metrics(data: Path, split: str) -> dict:
+    """``planning_eval.metrics.score`` of the constant-velocity baseline on every frame of ``split``."""
+    from planning_eval import baselines, layout, load_ground_truth, load_info, load_messages
+    from planning_eval.metrics import score
+
+    tokens = [r["token"] for r in load_messages(layout.split_file(data, split))]
+    records = load_info(layout.info_file(data))
+    return score(baselines.predict("constant_velocity", records, tokens),
+                 load_ground_truth(layout.gt_dir(data, split, must_exist=True), tokens=tokens), tokens=tokens)
+
+
 def write_report(out: Path, recipe, results: dict, *, wall_seconds: float | None = None) -> dict:
     """Write report.json / report.md / figures for a finished pipeline run; returns the report dict."""
-    from distill.pipeline import constant_velocity_metrics
     from planning_eval.loaders import write_json
     from planning_eval.metrics import format_table
 
@@ -655,8 +666,8 @@ def write_report(out: Path, recipe, results: dict, *, wall_seconds: float | None
         f"{teacher_params / max(student_params, 1):.1f}x smaller). Best checkpoints chosen on val, scored here on "
         f"the held-out test split; greedy decoding, {recipe.max_new_tokens} new tokens. Tokenizer: a "
         f"{results.get('tokenizer', {}).get('size', '?')}-token BPE, numbers cut as `{recipe.tokenizer_numbers}` "
-        f"(distill.tokenizer). Chat template `{recipe.chat_template}` (distill.chat); GKD and RL losses normalised "
-        f"`{recipe.distill_loss_norm}` (train.loss_norm), the SFT stages `global`.",
+        f"(distill.qwen3.tokenizer). Chat template `{recipe.chat_template}` (distill.qwen3.chat); GKD and RL losses "
+        f"normalised `{recipe.distill_loss_norm}` (train.loss_norm), the SFT stages `global`.",
         "",
         f"Seeds: {n_s} student seed(s) {list(recipe.student_seeds)}, {n_t} teacher seed(s) "
         f"{list(recipe.teacher_seeds)}" + (" (the teacher row is a single seed)" if n_t == 1 else "")
