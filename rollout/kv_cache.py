@@ -25,7 +25,8 @@ A shared block (``open_shared(t)``, on an empty cache): slots [0, t) hold the sa
 row (a common prompt prefix); its forward runs at batch 1 and ``update`` broadcasts its K/V into
 every row. ``sdpa_mask(dtype)`` gives the open block's mask as SDPA takes it fastest: ``is_causal``
 for a block that starts the cache without padding, else the additive float mask, built once per
-``open`` (a decode step's is a view of a per-slot row, no allocation).
+``open`` (a decode step's is a view of a per-slot row, no allocation). ``rewind`` and ``compact``
+take back rejected speculative tokens (``rollout.speculative``).
 """
 from __future__ import annotations
 
@@ -159,6 +160,42 @@ class KVCache:
                 m = self._mask  # (B, 1, t, S')
                 self._bias = torch.zeros(m.shape, dtype=dtype, device=m.device).masked_fill_(~m, float("-inf"))
         return self._bias, False
+
+    def rewind(self, start: int, keep: torch.Tensor) -> None:
+        """Take back part of what the forwards since slot ``start`` wrote (speculative decoding):
+        slots from ``start + t`` on are dropped (``length`` = start + t) and slot ``start + j`` of
+        row b stays a key only where ``keep[b, j]`` (B, t) bool is True; the others become holes
+        that no later query sees. Dynamic mode only."""
+        if self.static:
+            raise RuntimeError("KVCache.rewind: the cache is in static (CUDA-graph) mode")
+        t = keep.shape[1]
+        if start < 0 or start + t > self.length or keep.shape[0] != self.k.shape[1]:
+            raise ValueError(f"KVCache.rewind: slots [{start}, {start + t}) for {keep.shape[0]} rows, the cache "
+                             f"holds {self.length} slots of {self.k.shape[1]} rows")
+        self.key_valid[:, start + t:self.length] = False
+        self.key_valid[:, start:start + t] &= keep
+        self.length = start + t
+        self._mask = self._bias = self._bias_keys = None  # rebuilt from key_valid by the next open
+
+    def compact(self) -> None:
+        """Squeeze out the holes ``rewind`` left: each row's valid slots move to the front, in
+        order, K/V with them; ``length`` becomes the most valid slots of any row. Positions are the
+        caller's (explicit position ids), so what every later query attends to is unchanged."""
+        if self.static:
+            raise RuntimeError("KVCache.compact: the cache is in static (CUDA-graph) mode")
+        n = self.length
+        valid = self.key_valid[:, :n]  # (B, S')
+        order = torch.sort((~valid).to(torch.int8), dim=1, stable=True).indices  # (B, S') valid slots first
+        keep = int(valid.sum(dim=1).max()) if n else 0
+        idx = order[:, :keep]  # (B, S'')
+        L, B, H, _, D = self.k.shape
+        gather = idx[None, :, None, :, None].expand(L, B, H, keep, D)
+        self.k[:, :, :, :keep] = self.k[:, :, :, :n].gather(3, gather)
+        self.v[:, :, :, :keep] = self.v[:, :, :, :n].gather(3, gather)
+        self.key_valid[:, :keep] = valid.gather(1, idx)
+        self.key_valid[:, keep:] = False
+        self.length = keep
+        self._mask = self._bias = self._bias_keys = None
 
     def reset(self) -> None:
         """Empty the cache (no valid key, length 0, dynamic mode, K/V zeroed, scratch cleared) in
