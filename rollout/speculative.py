@@ -2,8 +2,9 @@
 forward, and the output is the target's own (docs/method.md, "Speculative decoding").
 
 ``speculative_generate(target, draft, prompts, *, k, max_new_tokens, ...) -> SpeculativeRollout``,
-with ``generate``'s conventions: left-padded prompts, per-row positions, stop tokens (the EOS is
-part of the completion), ``pad_token_id`` after it, ``seed`` an int or one per row. Both models
+with ``generate``'s conventions: left-padded prompts (their shared prefix prefilled once), per-row
+positions, stop tokens (the EOS is part of the completion), ``pad_token_id`` after it, ``seed`` an
+int or one per row. Both models
 follow the forward contract of ``rollout/sampler.py`` and share the vocabulary.
 
 One round, for every row at once: the draft decodes the pending token and k proposals y_1..y_k
@@ -28,7 +29,7 @@ from collections.abc import Sequence
 import torch
 
 from rollout.kv_cache import KVCache
-from rollout.sampler import Rollout, _generators, _intra_op_threads, left_pad
+from rollout.sampler import Rollout, _generators, _intra_op_threads, left_pad, shared_prefix_length
 from rollout.sampling import check_sampling_args, race_noise, sampling_logprobs
 
 __all__ = ["SpeculativeRollout", "speculative_generate"]
@@ -103,17 +104,29 @@ class _Speculation:
             return torch.log_softmax(logits.float(), dim=-1)
         return sampling_logprobs(logits.reshape(-1, logits.shape[-1]), *self.sampling).view(logits.shape)
 
-    def prefill(self) -> torch.Tensor:
+    def _prefill_one(self, model, cache: KVCache, prompts) -> torch.Tensor:
+        """One model's prompt forwards, as ``generate`` lays them out (the shared prefix once at
+        batch 1, then the rows' suffixes); the logits after each prompt (B, V)."""
+        Lp = shared_prefix_length(prompts)
+        if not Lp:
+            positions = (self.valid.long().cumsum(-1) - 1).clamp(min=0)  # (B, P)
+            cache.open(self.valid)
+            return model.forward_cached(self.ids, positions, cache, last_only=True)[:, -1], positions[:, -1:] + 1
+        suffix_ids, suffix_valid = (t.to(self.device) for t in left_pad([p[Lp:] for p in prompts], self.pad))
+        cache.open_shared(Lp)
+        model.forward_cached(torch.as_tensor([list(prompts[0][:Lp])], dtype=torch.long, device=self.device),
+                             torch.arange(Lp, device=self.device)[None], cache, last_only=True)  # (1, Lp)
+        positions = Lp + (suffix_valid.long().cumsum(-1) - 1).clamp(min=0)  # (B, Ps)
+        cache.open(suffix_valid)
+        return model.forward_cached(suffix_ids, positions, cache, last_only=True)[:, -1], positions[:, -1:] + 1
+
+    def prefill(self, prompts) -> torch.Tensor:
         """Both prompts' forwards; the first token, from the target alone. Returns it (B,)."""
-        positions = (self.valid.long().cumsum(-1) - 1).clamp(min=0)  # (B, P)
-        self.tc.open(self.valid)
-        logits = self.target.forward_cached(self.ids, positions, self.tc, last_only=True)[:, -1]  # (B, V)
-        self.dc.open(self.valid)
-        draft_logits = self.draft.forward_cached(self.ids, positions, self.dc, last_only=True)
+        logits, self.next_pos = self._prefill_one(self.target, self.tc, prompts)  # (B, V), (B, 1)
+        draft_logits, _ = self._prefill_one(self.draft, self.dc, prompts)
         if draft_logits.shape[-1] != logits.shape[-1]:
             raise ValueError(f"the draft's vocabulary ({draft_logits.shape[-1]} logits) is not the target's "
                              f"({logits.shape[-1]}): a draft must share the target's tokenizer and vocabulary")
-        self.next_pos = positions[:, -1:] + 1  # (B, 1): the pending token's position
         logp = self.target_logp(logits)  # (B, V)
         tok = logp.argmax(-1) if self.sampling is None else _draw(logp, self.gens)
         self.passes += 1
@@ -249,7 +262,7 @@ def speculative_generate(target, draft, prompts: Sequence[Sequence[int]], *, k: 
         spec = _Speculation(target, draft, prompts, k, max_new_tokens,
                             None if temperature == 0 else (temperature, top_k, top_p), eos_token_ids, pad_token_id,
                             gens, device)
-        pending = spec.prefill()
+        pending = spec.prefill(prompts)
         while not bool(spec.done.all()):
             pending = spec.round(pending)
         return spec.result()

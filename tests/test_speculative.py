@@ -187,3 +187,16 @@ def test_kv_cache_rewind_and_compact_keep_what_queries_see():
         torch.testing.assert_close(model.forward_cached(ids[:, 6:7], pos[:, 6:7], spec), want, atol=1e-5, rtol=0)
     with pytest.raises(ValueError, match="KVCache.rewind"):
         spec.rewind(5, torch.ones(2, 9, dtype=torch.bool))
+
+
+def test_a_shared_prompt_prefix_is_prefilled_once_and_changes_nothing(models, monkeypatch):
+    target, _, near = models
+    common = torch.randint(0, VOCAB, (24,), generator=torch.Generator().manual_seed(9)).tolist()
+    prompts = [common + p for p in ragged_prompts(5, 4, 20, seed=4)]
+    shared = []
+    real = KVCache.open_shared
+    monkeypatch.setattr(KVCache, "open_shared", lambda self, t: (shared.append(t), real(self, t))[1])
+    ref = generate(target, prompts, max_new_tokens=20, temperature=0, eos_token_ids=EOS, share_prefix=False)
+    r = speculative_generate(target, near, prompts, k=3, max_new_tokens=20, eos_token_ids=EOS)
+    assert shared == [24, 24]  # the target's and the draft's prefill
+    assert r.completions == ref.completions and torch.equal(r.tokens, ref.tokens)
