@@ -9,7 +9,7 @@ This runs the mini recipe's teacher stage by itself, with what is being varied a
 synthetic data of the mini recipe (written to ``DIR/data`` unless ``--data`` names an existing one),
 a BPE trained on it with the chosen number split (``distill.qwen3.tokenizer``), the ``tiny-teacher``
 preset with ``--model`` overrides, SFT with the mini recipe's training config
-(``distill.experiment.pipeline._train_config``: batch 8, length-grouped), then greedy evaluation of the chosen
+(``distill.experiment.steps.train_config``: batch 8, length-grouped), then greedy evaluation of the chosen
 epochs' checkpoints on val (``distill.evaluation.evaluate``) next to constant velocity on the same frames.
 Prints a table and last one JSON line. Not a test: a learning experiment that takes minutes.
 """
@@ -45,8 +45,8 @@ def main(argv=None):
     import torch
 
     from distill.evaluation.evaluate import evaluate_checkpoint
-    from distill.experiment.pipeline import RECIPES, _checkpoints, _train_config
-    from distill.experiment.report import constant_velocity_metrics
+    from distill.experiment.recipes import RECIPES
+    from distill.experiment.steps import checkpoints, constant_velocity_metrics, train_config
     from distill.qwen3.model import CausalLM
     from distill.qwen3.tokenizer import model_vocab_size, save_tokenizer
     from distill.training.presets import model_preset
@@ -73,9 +73,9 @@ def main(argv=None):
     model.save_pretrained(init)
     save_tokenizer(tok, init)
     epochs = args.epochs or recipe.teacher_epochs
-    cfg = _train_config(recipe, "sft", data=data, out=os.path.join(out, "teacher"), student=init, teacher=None,
-                        epochs=epochs, lr=args.lr or recipe.teacher_lr, max_steps=None, max_examples=None,
-                        group_by_length=recipe.teacher_group_by_length)
+    cfg = train_config(recipe, "sft", data=data, out=os.path.join(out, "teacher"), student=init, teacher=None,
+                       epochs=epochs, lr=args.lr or recipe.teacher_lr, max_steps=None, max_examples=None,
+                       group_by_length=recipe.teacher_group_by_length)
     cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, **json.loads(args.train)))
     t0 = time.perf_counter()
     if (Path(cfg.out) / f"epoch_{epochs}").is_dir():  # trained before: score it again, with its logged time
@@ -88,7 +88,7 @@ def main(argv=None):
 
     wanted = None if args.eval_epochs is None else {int(e) for e in args.eval_epochs.split(",")}
     rows = []
-    for ckpt in _checkpoints(Path(cfg.out)):
+    for ckpt in checkpoints(Path(cfg.out)):
         kind, n = ckpt.name.split("_", 1)
         if kind != "epoch" or (wanted is not None and int(n) not in wanted):
             continue

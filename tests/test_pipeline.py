@@ -1,4 +1,4 @@
-"""distill.experiment.pipeline (the main job) on the smoke recipe, and the paper-scale dry run."""
+"""distill.experiment (the main job) on the smoke recipe, and the paper-scale dry run."""
 import json
 
 import pytest
@@ -6,7 +6,8 @@ import pytest
 
 @pytest.fixture(scope="module")
 def smoke_run(tmp_path_factory):
-    from distill.experiment.pipeline import RECIPES, run_pipeline
+    from distill.experiment.pipeline import run_pipeline
+    from distill.experiment.recipes import RECIPES
 
     out = tmp_path_factory.mktemp("smoke")
     logs = []
@@ -16,7 +17,8 @@ def smoke_run(tmp_path_factory):
 
 @pytest.mark.slow
 def test_smoke_recipe_runs_every_stage_and_reports_every_row(smoke_run):
-    from distill.experiment.pipeline import RECIPES, ROW_NAMES, STUDENT_ROWS, stage_graph
+    from distill.experiment.graph import stage_graph
+    from distill.experiment.recipes import RECIPES, ROW_NAMES, STUDENT_ROWS
 
     out, report, logs = smoke_run
     recipe = RECIPES["smoke"]
@@ -123,7 +125,9 @@ def test_smoke_recipe_runs_every_stage_and_reports_every_row(smoke_run):
 
 @pytest.mark.slow
 def test_second_invocation_reuses_finished_stages(smoke_run):
-    from distill.experiment.pipeline import RECIPES, run_pipeline, stage_graph
+    from distill.experiment.graph import stage_graph
+    from distill.experiment.pipeline import run_pipeline
+    from distill.experiment.recipes import RECIPES
 
     out, report, _ = smoke_run
     logs = []
@@ -140,7 +144,8 @@ def test_changed_controls_rerun_their_scoring_only(smoke_run, tmp_path):
     import dataclasses
     import shutil
 
-    from distill.experiment.pipeline import RECIPES, run_pipeline
+    from distill.experiment.pipeline import run_pipeline
+    from distill.experiment.recipes import RECIPES
 
     out = tmp_path / "smoke"
     shutil.copytree(smoke_run[0], out)
@@ -159,7 +164,8 @@ def test_a_folder_of_another_recipe_is_refused(smoke_run):
     """A stage is reused only by a recipe that agrees on the fields it depends on."""
     import dataclasses
 
-    from distill.experiment.pipeline import RECIPES, run_pipeline
+    from distill.experiment.pipeline import run_pipeline
+    from distill.experiment.recipes import RECIPES
 
     out, _, _ = smoke_run
     other = dataclasses.replace(RECIPES["smoke"], name="mini", num_train=2000)
@@ -176,20 +182,21 @@ def test_a_folder_of_another_recipe_is_refused(smoke_run):
 def test_stage_time_is_the_sum_of_its_attempts(tmp_path, monkeypatch):
     import time
 
-    from distill.experiment import pipeline
+    from distill.experiment import runner
+    from distill.experiment.recipes import RECIPES
 
-    monkeypatch.setattr(pipeline, "HEARTBEAT_SECONDS", 0.02)
-    recipe = pipeline.RECIPES["smoke"]
+    monkeypatch.setattr(runner, "HEARTBEAT_SECONDS", 0.02)
+    recipe = RECIPES["smoke"]
 
     def killed():
         time.sleep(0.3)
         raise KeyboardInterrupt  # the first attempt dies; its time so far is on disk
 
     with pytest.raises(KeyboardInterrupt):
-        pipeline._stage(tmp_path, "data", killed, lambda s: None, recipe)
+        runner.run_stage(tmp_path, "data", killed, lambda s: None, recipe)
     first = json.loads((tmp_path / "stages" / "data.attempt.json").read_text())
     assert first["attempts"] == 1 and first["seconds"] >= 0.25
-    result = pipeline._stage(tmp_path, "data", lambda: time.sleep(0.1) or {"ok": 1}, lambda s: None, recipe)
+    result = runner.run_stage(tmp_path, "data", lambda: time.sleep(0.1) or {"ok": 1}, lambda s: None, recipe)
     assert result["attempts"] == 2 and result["seconds"] >= 0.35 and result["ok"] == 1
     assert result["recipe"] == "smoke" and result["fields"]["num_train"] == recipe.num_train
     assert not (tmp_path / "stages" / "data.attempt.json").exists()
@@ -198,18 +205,19 @@ def test_stage_time_is_the_sum_of_its_attempts(tmp_path, monkeypatch):
 def test_a_stage_runs_again_when_its_dependencies_changed(tmp_path):
     """A marker records digests of its dependencies' results: the same outputs (their timing aside)
     reuse it; a changed, new or dropped dependency runs the stage again (and says which)."""
-    from distill.experiment import pipeline
+    from distill.experiment import runner
+    from distill.experiment.recipes import RECIPES
 
-    recipe, logs, calls = pipeline.RECIPES["smoke"], [], []
+    recipe, logs, calls = RECIPES["smoke"], [], []
 
     def run(deps):
         logs.clear()
-        return pipeline._stage(tmp_path, "test_controls", lambda: calls.append(1) or {"n": len(calls)},
-                               logs.append, recipe, deps)
+        return runner.run_stage(tmp_path, "test_controls", lambda: calls.append(1) or {"n": len(calls)},
+                                logs.append, recipe, deps)
 
     # a result in memory (tuples, int keys beside str keys) digests as it does read back from its marker
-    assert pipeline._digest({"rows": {0: (1, 2), "x": 3}}) == pipeline._digest({"rows": {"0": [1, 2], "x": 3},
-                                                                                "seconds": 1.0})
+    assert runner.digest({"rows": {0: (1, 2), "x": 3}}) == runner.digest({"rows": {"0": [1, 2], "x": 3},
+                                                                          "seconds": 1.0})
     a = {"best": "x/epoch_2", "seconds": 3.0, "attempts": 1}
     assert run({"a": a})["n"] == 1
     assert run({"a": dict(a, seconds=9.0, attempts=2, threads=4)})["n"] == 1  # bookkeeping only: reused
@@ -229,7 +237,8 @@ def test_a_stage_runs_again_when_its_dependencies_changed(tmp_path):
 
 
 def test_stop_after_and_unknown_stage(tmp_path):
-    from distill.experiment.pipeline import RECIPES, run_pipeline
+    from distill.experiment.pipeline import run_pipeline
+    from distill.experiment.recipes import RECIPES
 
     stages = run_pipeline(RECIPES["smoke"], tmp_path, log=lambda s: None, stop_after="data")
     assert set(stages) == {"data"} and (tmp_path / "data" / "train.json").is_file()
@@ -253,7 +262,7 @@ def test_teacher_seeds_flag(tmp_path, capsys):
 def test_recipe_seeds_are_checked():
     import dataclasses
 
-    from distill.experiment.pipeline import RECIPES
+    from distill.experiment.recipes import RECIPES
 
     for bad in ((), (0, 0), (-1,)):
         with pytest.raises(ValueError, match="student_seeds must be distinct integers"):
@@ -263,7 +272,7 @@ def test_recipe_seeds_are_checked():
 
 
 def test_best_learning_rate_keeps_the_shared_rate_on_a_tie():
-    from distill.experiment.pipeline import best_learning_rate
+    from distill.experiment.steps import best_learning_rate
 
     def swept(l2, format_errors=0.0):
         return {"best_stp3_l2_avg": l2, "best_format_error_rate": format_errors, "best": "checkpoint"}
@@ -282,16 +291,18 @@ def test_workers_run_independent_stages_in_child_processes(tmp_path):
     dependency is missing fails with the stage named."""
     import dataclasses
 
-    from distill.experiment import pipeline
+    from distill.experiment import pipeline, runner
+    from distill.experiment.graph import stage_graph
+    from distill.experiment.recipes import RECIPES
 
-    recipe = dataclasses.replace(pipeline.RECIPES["smoke"], student_init_steps=3, teacher_epochs=1)
+    recipe = dataclasses.replace(RECIPES["smoke"], student_init_steps=3, teacher_epochs=1)
     (tmp_path / "stages").mkdir()
     (tmp_path / "stages" / "recipe.json").write_text(json.dumps(dataclasses.asdict(recipe)))
     wanted = ("data", "tokenizer", "teacher.t0", "student_init.s0", "student_init.s1")
-    nodes = [n for n in pipeline.stage_graph(recipe, tmp_path) if n.name in wanted]
+    nodes = [n for n in stage_graph(recipe, tmp_path) if n.name in wanted]
     assert [n.name for n in nodes if n.solo] == ["teacher.t0"]
     logs = []
-    results = pipeline._run_parallel(recipe, tmp_path, nodes, logs.append, workers=2, threads=2)
+    results = runner.run_parallel(recipe, tmp_path, nodes, logs.append, workers=2, threads=2)
     assert set(results) == set(wanted)
     assert {k: r["threads"] for k, r in results.items()} == {"data": 1, "tokenizer": 1, "teacher.t0": 2,
                                                               "student_init.s0": 1, "student_init.s1": 1}
@@ -321,7 +332,8 @@ def _row(name, seed, l2, fmt=0.0, col=0.1):
 
 def test_findings_from_known_numbers():
     """The three findings and the collapse sentence on rows whose answers are known by hand."""
-    from distill.experiment.report import METRICS, aggregate, findings
+    from distill.experiment.findings import findings
+    from distill.experiment.rows import METRICS, aggregate
 
     rows = [_row("teacher", 0, 1.0, col=0.1), _row("constant_velocity", None, 1.1)]
     for s, (g, r, sft, start) in enumerate([(1.1, 2.0, 1.3, 2.0), (1.2, 2.2, 1.3, 2.2), (1.3, None, 1.4, 2.4)]):
@@ -361,7 +373,8 @@ def test_findings_from_known_numbers():
 
 def test_capacity_finding_with_both_long_runs():
     """The capacity control's sentence: SFT and GKD for the teacher's budget, each against the teacher."""
-    from distill.experiment.report import METRICS, aggregate, findings
+    from distill.experiment.findings import findings
+    from distill.experiment.rows import METRICS, aggregate
 
     rows = [_row("teacher", 0, 1.0), _row("gkd", 0, 1.6), _row("sft_student", 0, 1.8)]
     controls = {"rows": [_row("sft_long", 0, 1.5), _row("gkd_long", 0, 1.3)], "best_lr": None}
@@ -391,7 +404,8 @@ def _closed_row(name, seed, displacement, open_loop, col=0.25):
 
 def test_closed_loop_finding_needs_more_than_the_spread():
     """The closed-loop finding: a widening within the seeds' spread is reported as such and does not hold."""
-    from distill.experiment.report import CLOSED_METRICS, aggregate, findings
+    from distill.experiment.findings import findings
+    from distill.experiment.rows import CLOSED_METRICS, aggregate
 
     def facts(gkd_disp, sft_disp):
         rows = [_closed_row("gkd", s, d, 2.0) for s, d in enumerate(gkd_disp)]

@@ -6,7 +6,8 @@ with, ``distill.qwen3.chat``) and answers all episodes of a tick with one batche
 (``distill.evaluation.evaluate.generate_answers``, ``rollout.generate``), so an episode's answers do not
 depend on the other episodes of the batch (the sampler is batch invariant on CPU fp32).
 
-``closed_loop(...)`` runs one planner (a checkpoint, a baseline or the expert replay) on
+``drive(episodes, ...)`` runs one planner (a checkpoint, a baseline or the expert replay) on given
+episodes and returns its metrics and the run; ``closed_loop(...)`` drives it on
 ``planning_eval.synthetic.generate_episodes(num, seed, duration=...)`` and writes
 ``OUT/closed_loop.json`` (the metrics of ``planning_eval.closed_loop.simulate`` plus what ran) and
 ``OUT/closed_loop.png`` (the first episodes' driven paths against the expert's, over the boxes of
@@ -19,11 +20,16 @@ from pathlib import Path
 
 import torch
 
+from distill.evaluation.evaluate import check_context_length, generate_answers
+from distill.qwen3.config import Qwen3Config
+from distill.qwen3.model import CausalLM
+from distill.qwen3.tokenizer import load_tokenizer
 from planning_eval import closed_loop as sim
+from planning_eval.figures import plot_closed_loop
 from planning_eval.files import atomic_write_text, writable_directory
 from planning_eval.synthetic import generate_episodes
 
-__all__ = ["ModelPlanner", "closed_loop", "EPISODE_BYTES", "check_episode_memory"]
+__all__ = ["ModelPlanner", "closed_loop", "drive", "EPISODE_BYTES", "check_episode_memory"]
 
 # Host memory one synthetic 8 s episode costs the closed loop, with a margin: the marginal peak RSS
 # of ``eval.py closed-loop --baseline constant_velocity`` was ~0.75 MB per episode (8 vs 64 episodes);
@@ -61,11 +67,6 @@ class ModelPlanner:
                  first_messages: list[list[dict]] | None = None):
         """``first_messages``: the first tick's messages, checked against the model's positions before
         the weights load (every tick's prompts are checked again before they are decoded)."""
-        from distill.evaluation.evaluate import check_context_length
-        from distill.qwen3.config import Qwen3Config
-        from distill.qwen3.model import CausalLM
-        from distill.qwen3.tokenizer import load_tokenizer
-
         if max_new_tokens < 1 or batch_size < 1:
             raise ValueError(f"max_new_tokens and batch_size must be >= 1, got {max_new_tokens}, {batch_size}")
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
@@ -85,12 +86,33 @@ class ModelPlanner:
                                                    enable_thinking=False) for m in messages]
 
     def __call__(self, messages: list[list[dict]]) -> list[str]:
-        from distill.evaluation.evaluate import generate_answers
-
         prompts = self._prompts(messages)
         with torch.inference_mode():
             return generate_answers(self.model, self.tokenizer, prompts, max_new_tokens=self.max_new_tokens,
                                     batch_size=self.batch_size, progress=False)
+
+
+def _check_planner(checkpoint, baseline) -> None:
+    if (checkpoint is None) == (baseline is None):
+        raise ValueError("pass exactly one of checkpoint and baseline")
+    if baseline is not None and baseline not in sim.PLANNERS:
+        raise ValueError(f"unknown baseline {baseline!r} (known: {sorted(sim.PLANNERS)})")
+
+
+def drive(episodes: list, *, checkpoint=None, baseline=None, replan_every: float = 1.0, max_new_tokens: int = 512,
+          batch_size: int = 16, device=None) -> tuple[dict, sim.ClosedLoopRun]:
+    """One planner (``checkpoint`` or ``baseline``: a name of ``planning_eval.closed_loop.PLANNERS``)
+    closed loop on ``episodes``: the metrics of ``planning_eval.closed_loop.evaluate`` and the run."""
+    _check_planner(checkpoint, baseline)
+    if baseline is not None:
+        planner = sim.PLANNERS[baseline]()
+    else:
+        first = [sim.prompt_messages(sim.frame_record(ep, ep.ego_xy, ep.ego_yaw, ep.ego_speed, ep.i0)[0])
+                 for ep in episodes]
+        planner = ModelPlanner(checkpoint, max_new_tokens=max_new_tokens, batch_size=batch_size, device=device,
+                               first_messages=first)
+    run = sim.run_closed_loop(planner, episodes, replan_every=replan_every)
+    return sim.evaluate(run), run
 
 
 def closed_loop(*, out, checkpoint=None, baseline=None, episodes: int = 32, seed: int = 0, duration: float = 8.0,
@@ -98,28 +120,19 @@ def closed_loop(*, out, checkpoint=None, baseline=None, episodes: int = 32, seed
                 figure_episodes: int = 4) -> dict:
     """Run one planner closed loop (``checkpoint`` or ``baseline``: a name of
     ``planning_eval.closed_loop.PLANNERS``, e.g. ``expert``) and write the JSON and the figure."""
-    if (checkpoint is None) == (baseline is None):
-        raise ValueError("pass exactly one of checkpoint and baseline")
+    _check_planner(checkpoint, baseline)
     if episodes < 1:
         raise ValueError(f"episodes (--episodes) must be >= 1, got {episodes}")
-    if baseline is not None and baseline not in sim.PLANNERS:
-        raise ValueError(f"unknown baseline {baseline!r} (known: {sorted(sim.PLANNERS)})")
     out = writable_directory(out, "--out")  # before the simulation: its results are never lost at the write
     check_episode_memory(episodes, duration)
     eps = generate_episodes(episodes, seed, duration=duration)
-    first = [sim.prompt_messages(sim.frame_record(ep, ep.ego_xy, ep.ego_yaw, ep.ego_speed, ep.i0)[0]) for ep in eps]
-    planner = sim.PLANNERS[baseline]() if baseline else ModelPlanner(
-        checkpoint, max_new_tokens=max_new_tokens, batch_size=batch_size, device=device,
-        first_messages=first)
-    run = sim.run_closed_loop(planner, eps, replan_every=replan_every)
-    result = sim.evaluate(run)
+    result, run = drive(eps, checkpoint=checkpoint, baseline=baseline, replan_every=replan_every,
+                        max_new_tokens=max_new_tokens, batch_size=batch_size, device=device)
     result["planner"] = {"checkpoint": None if checkpoint is None else str(checkpoint), "baseline": baseline}
     result["episodes_source"] = {"generator": "planning_eval.synthetic.generate_episodes", "num": episodes,
                                  "seed": seed, "duration_s": duration}
     atomic_write_text(out / "closed_loop.json", json.dumps(result, indent=1, allow_nan=False) + "\n")
     name = Path(checkpoint).name if checkpoint else baseline
-    from planning_eval.figures import plot_closed_loop
-
     shown = [sim.near_drive_view(ep, run.xy[e]) for e, ep in enumerate(eps[:figure_episodes])]
     plot_closed_loop(shown, {name: run.xy[:figure_episodes]}, out / "closed_loop.png")
     return result

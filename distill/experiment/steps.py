@@ -1,0 +1,224 @@
+"""What the stages do: make the data and the tokenizer, train a run, sweep its checkpoints on val,
+score checkpoints and the constant-velocity baseline on test, drive them closed loop.
+
+Contract: each function returns the JSON result a stage records; every path in a result is relative
+to the pipeline folder ``out``. A training run records its ``run`` directory, its ``checkpoints``,
+its ``method`` and ``grad_clip``; a sweep its per-checkpoint ``rows`` and the ``best`` one (the rule:
+docs/experiment.md); a test its ``rows`` and their ``predictions``; a closed loop its ``rows`` and
+what its figure draws of the first episodes (``shown``).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from distill.evaluation import closed_loop as model_loop
+from distill.evaluation.evaluate import evaluate_checkpoint
+from distill.experiment.recipes import Recipe
+from distill.qwen3.model import CausalLM, Qwen3Config
+from distill.qwen3.tokenizer import load_tokenizer, model_vocab_size, save_tokenizer, train_tokenizer
+from distill.training import methods
+from distill.training.checkpoint import latest_checkpoint, save_checkpoint
+from distill.training.presets import model_preset, tiny
+from distill.training.trainer import train
+from planning_eval import baselines, layout, load_ground_truth, load_info, load_messages, synthetic
+from planning_eval import closed_loop as sim
+from planning_eval.metrics import score
+
+__all__ = ["rel", "checkpoints", "train_config", "make_data", "make_tokenizer", "random_init", "train_run", "sweep",
+           "choose", "best_learning_rate", "test_rows", "constant_velocity_metrics", "constant_velocity", "drive_rows",
+           "FIGURE_EPISODES"]
+
+FIGURE_EPISODES = 4  # the closed-loop episodes a stage keeps for the report's figure
+
+
+def rel(out: Path, path) -> str:
+    """``path`` relative to the run directory (report.json and the markers hold no machine's paths)."""
+    return os.path.relpath(Path(path), out)
+
+
+def checkpoints(run_dir: Path) -> list[Path]:
+    """epoch_<k> (and a final step_<n>) model directories, in training order."""
+    def key(p: Path):
+        kind, n = p.name.split("_", 1)
+        return (int(n), kind == "step")
+    dirs = [p for p in run_dir.iterdir() if p.is_dir() and (p / "config.json").is_file()
+            and p.name.split("_", 1)[0] in ("epoch", "step") and p.name.split("_", 1)[1].isdigit()]
+    return sorted(dirs, key=key)
+
+
+def train_config(recipe: Recipe, method: str, *, data: Path, out: Path, student: str, teacher: str | None,
+                 epochs: int, lr: float, max_steps: int | None, max_examples: int | None,
+                 group_by_length: bool = False, seed: int = 0):
+    """The ``RunConfig`` of one training stage: the ``tiny`` preset with the recipe's values."""
+    cfg = tiny(method, student=student, teacher=teacher)
+    distilled = methods.method(method).needs_teacher
+    return dataclasses.replace(
+        cfg, seed=recipe.seed + seed, out=str(out),
+        data=dataclasses.replace(cfg.data, path=str(data), max_prompt_tokens=2048, max_answer_tokens=256,
+                                 max_examples=max_examples, group_by_length=group_by_length,
+                                 chat_template=recipe.chat_template),
+        train=dataclasses.replace(cfg.train, lr=lr, epochs=epochs, max_steps=max_steps, batch_size=recipe.batch_size,
+                                  micro_batch_size=recipe.micro_batch_size, warmup_steps=0,
+                                  loss_norm=recipe.distill_loss_norm if distilled else "global"),
+        sampling=dataclasses.replace(cfg.sampling, max_new_tokens=recipe.max_new_tokens),
+        log=dataclasses.replace(cfg.log, every_steps=10),
+    )
+
+
+def make_data(recipe: Recipe, out: Path) -> dict:
+    counts = synthetic.write_dataset(out / "data", recipe.num_train, recipe.num_val, recipe.data_seed,
+                                     num_test=recipe.num_test, max_objects=recipe.max_objects)
+    return {"counts": counts, "dir": "data"}
+
+
+def make_tokenizer(recipe: Recipe, out: Path) -> dict:
+    texts = [m["content"] for row in load_messages(layout.split_file(out / "data", "train")) for m in row["messages"]]
+    tok = train_tokenizer(texts, recipe.tokenizer_vocab, numbers=recipe.tokenizer_numbers,
+                          chat_template=recipe.chat_template)
+    save_tokenizer(tok, out / "tokenizer")
+    return {"size": len(tok), "numbers": recipe.tokenizer_numbers, "chat_template": recipe.chat_template,
+            "dir": "tokenizer"}
+
+
+def random_init(out: Path, role: str, preset: str, weights_seed: int, tag: str) -> str:
+    """A randomly initialised model directory (deterministic: rewritten identically on a retry)."""
+    path = out / "init" / f"{role}.{tag}"
+    if not (path / "model.safetensors").is_file():
+        tok = load_tokenizer(out / "tokenizer")
+        model = CausalLM(model_preset(preset, model_vocab_size(tok)), seed=weights_seed)
+        save_checkpoint(path, model_state=model.state_dict(), model_config=model.config, tokenizer=tok,
+                        run_config=None)
+    return str(path)
+
+
+def train_run(recipe: Recipe, out: Path, method: str, run: str, student: str, teacher: str | None, epochs: int,
+              lr: float, *, seed: int, max_steps=None, max_examples=None, group_by_length=False) -> dict:
+    """Train (or resume from its latest checkpoint) the run ``out/run``."""
+    cfg = train_config(recipe, method, data=out / "data", out=out / run, student=student, teacher=teacher,
+                       epochs=epochs, lr=lr, max_steps=max_steps, max_examples=max_examples,
+                       group_by_length=group_by_length, seed=seed)
+    resume = cfg.out if latest_checkpoint(cfg.out) else None
+    # an unfinished stage without a checkpoint left nothing worth keeping: start it over (logged)
+    train(cfg, resume=resume, overwrite=resume is None)
+    return {"run": run, "checkpoints": [rel(out, p) for p in checkpoints(out / run)], "method": method,
+            "grad_clip": cfg.train.grad_clip}
+
+
+def sweep(recipe: Recipe, out: Path, name: str, run: str, log) -> dict:
+    """Every checkpoint of the run ``out/run`` on val; the table and the chosen one."""
+    rows = []
+    for ckpt in checkpoints(out / run):
+        dest = out / "eval" / "val" / name / ckpt.name
+        if (dest / "metrics.json").is_file():
+            with open(dest / "metrics.json") as f:
+                m = json.load(f)
+        else:
+            m = evaluate_checkpoint(ckpt, out / "data", "val", dest, max_new_tokens=recipe.max_new_tokens,
+                                    batch_size=recipe.eval_batch_size, limit=recipe.val_limit, progress=False)
+        l2 = (m["stp3"]["l2"] or {}).get("avg")
+        rows.append({"checkpoint": rel(out, ckpt), "name": ckpt.name, "stp3_l2_avg": l2,
+                     "format_error_rate": m["format_error_rate"]})
+        log(f"  {name} {ckpt.name}: ST-P3 avg L2 {l2 if l2 is None else round(l2, 3)}, "
+            f"format errors {100 * m['format_error_rate']:.1f}%")
+    if not rows:
+        raise RuntimeError(f"{out / run}: no checkpoint to sweep")
+    return {"rows": rows, **choose(rows)}
+
+
+def choose(rows: list[dict]) -> dict:
+    """The sweep's rule: the lowest val L2 among the checkpoints whose format error rate is within
+    2 points of the best rate; the last checkpoint when none parsed a frame."""
+    best_rate = min(r["format_error_rate"] for r in rows)
+    eligible = [r for r in rows if r["format_error_rate"] <= best_rate + 0.02 and r["stp3_l2_avg"] is not None]
+    best = min(eligible, key=lambda r: r["stp3_l2_avg"]) if eligible else rows[-1]
+    return {"best": best["checkpoint"], "best_name": best["name"], "best_stp3_l2_avg": best["stp3_l2_avg"],
+            "best_format_error_rate": best["format_error_rate"]}
+
+
+def best_learning_rate(candidates: list[tuple[float, dict]]) -> tuple[float, dict]:
+    """The (learning rate, val sweep result) of the lowest val ST-P3 L2 (``best_stp3_l2_avg``) among
+    ``candidates``, a rate whose chosen checkpoint fails the format more often than not
+    (``best_format_error_rate`` > 0.5) or has no L2 ranked last; on a tie the earlier candidate wins
+    (the pipeline lists the shared rate first)."""
+    def key(c):
+        res = c[1]
+        l2 = res["best_stp3_l2_avg"]
+        return res["best_format_error_rate"] > 0.5, l2 if l2 is not None else float("inf")
+    return min(candidates, key=key)
+
+
+def _num_params(ckpt) -> int:
+    with torch.device("meta"):
+        return CausalLM(Qwen3Config.from_json(ckpt)).num_parameters()
+
+
+def test_rows(recipe: Recipe, out: Path, names: dict[str, str]) -> dict:
+    """Each checkpoint of ``names`` (row -> checkpoint path) greedy on the test split."""
+    rows, predictions = {}, {}
+    for row, ckpt in names.items():
+        dest = out / "eval" / "test" / row
+        m = evaluate_checkpoint(ckpt, out / "data", "test", dest, progress=False,
+                                max_new_tokens=recipe.max_new_tokens, batch_size=recipe.eval_batch_size)
+        m["checkpoint"] = rel(out, ckpt)
+        rows[row] = {"params": _num_params(ckpt), **m}
+        predictions[row] = rel(out, dest / "pred.pkl")
+    return {"rows": rows, "predictions": predictions}
+
+
+def constant_velocity_metrics(data: Path, split: str) -> dict:
+    """``planning_eval.metrics.score`` of the constant-velocity baseline on every frame of ``split``."""
+    tokens = [r["token"] for r in load_messages(layout.split_file(data, split))]
+    records = load_info(layout.info_file(data))
+    return score(baselines.predict("constant_velocity", records, tokens),
+                 load_ground_truth(layout.gt_dir(data, split, must_exist=True), tokens=tokens), tokens=tokens)
+
+
+def constant_velocity(out: Path) -> dict:
+    """The constant-velocity baseline on the test split, as a row of the test table."""
+    return {"rows": {"constant_velocity": {"params": 0, **constant_velocity_metrics(out / "data", "test"),
+                                           "checkpoint": None}}}
+
+
+def _shown(episodes: list, runs: dict) -> list[dict]:
+    """What the closed-loop figure draws of the first episodes: the expert's path from t = 0, the
+    boxes at t = 0 (index, x, y, w, l, yaw) of the objects that came near the expert or a drive of
+    ``runs`` (row -> run), and which of them came near each row's drive (``near``)."""
+    shown = []
+    for e, ep in enumerate(episodes[:FIGURE_EPISODES]):
+        i0 = ep.i0
+        near = {row: np.flatnonzero(sim.near_drive_view(ep, run.xy[e]).obj_valid[:, i0]).tolist()
+                for row, run in runs.items()}
+        boxes = [[m, *np.asarray([*ep.obj_xy[m, i0], *ep.obj_wlh[m, :2], ep.obj_yaw[m]], np.float64).tolist()]
+                 for m in sorted(set().union(*near.values()))]
+        shown.append({"manoeuvre": ep.manoeuvre, "duration": ep.duration, "i0": i0,
+                      "expert": ep.ego_xy[i0:].tolist(), "boxes": boxes, "near": near})
+    return shown
+
+
+def drive_rows(recipe: Recipe, out: Path, planners: dict[str, str], log) -> dict:
+    """Each planner of ``planners`` (row -> a checkpoint path or a baseline name of
+    ``planning_eval.closed_loop.PLANNERS``) closed loop on the recipe's episodes."""
+    model_loop.check_episode_memory(recipe.closed_loop_episodes, recipe.closed_loop_duration)
+    episodes = synthetic.generate_episodes(recipe.closed_loop_episodes, recipe.closed_loop_seed,
+                                           duration=recipe.closed_loop_duration, max_objects=recipe.max_objects)
+    rows, runs = {}, {}
+    for row, planner in planners.items():
+        baseline = planner in sim.PLANNERS
+        res, run = model_loop.drive(episodes, checkpoint=None if baseline else planner,
+                                    baseline=planner if baseline else None,
+                                    replan_every=recipe.closed_loop_replan_every,
+                                    max_new_tokens=recipe.max_new_tokens, batch_size=recipe.eval_batch_size)
+        runs[row] = run
+        rows[row] = {"checkpoint": None if baseline else rel(out, planner),
+                     "aggregate": res["aggregate"], "open_loop": res["open_loop"], "timing": res["timing"],
+                     "config": res["config"], "episodes": res["episodes"],
+                     "paths": run.xy[:FIGURE_EPISODES].round(3).tolist()}
+        log(f"  closed loop {row}: collision rate {res['aggregate']['collision_rate']}, "
+            f"progress {res['aggregate']['progress']}, parse failures {res['aggregate']['parse_failures']}")
+    return {"rows": rows, "shown": _shown(episodes, runs)}
