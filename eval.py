@@ -14,10 +14,17 @@ a class of some package) is refused, naming the file and the global, and nothing
 from __future__ import annotations
 
 import argparse
+import json
+
+from planning_eval.baselines import BASELINES
+from planning_eval.closed_loop import PLANNERS
+from planning_eval.commands import compare_command, figure_command, score_command
+from planning_eval.figures import FRAME_KINDS
 
 
 def _generate(args):
-    from distill.evaluation.evaluate import main as evaluate_main  # the model side lives in distill
+    # the model side (torch) lives in distill, imported only here: score / compare / figure stay numpy-only
+    from distill.evaluation.evaluate import main as evaluate_main
 
     return evaluate_main(checkpoint=args.checkpoint, data=args.data, split=args.split, out=args.out,
                          max_new_tokens=args.max_new_tokens, batch_size=args.batch_size, limit=args.limit,
@@ -25,21 +32,17 @@ def _generate(args):
 
 
 def _score(args):
-    from planning_eval.commands import score_command
-
     return score_command(pred=args.pred, baseline=args.baseline, data=args.data, gt=args.gt, out=args.out,
                          name=args.name, collision_method=args.collision_method)
 
 
 def _compare(args):
-    from planning_eval.commands import compare_command
-
     return compare_command(pred=args.pred, data=args.data, gt=args.gt, out=args.out,
                            collision_method=args.collision_method)
 
 
 def _closed_loop(args):
-    from distill.evaluation.closed_loop import closed_loop  # the model planner lives in distill
+    from distill.evaluation.closed_loop import closed_loop  # the model planner (torch), as in _generate
 
     result = closed_loop(out=args.out, checkpoint=args.checkpoint, baseline=args.baseline, episodes=args.episodes,
                          seed=args.seed, duration=args.duration, replan_every=args.replan_every,
@@ -49,23 +52,16 @@ def _closed_loop(args):
             "parse_failure_rate")
     print("| " + " | ".join(keys) + " |\n|" + "---|" * len(keys))
     print("| " + " | ".join("-" if agg[k] is None else f"{agg[k]:.3f}" for k in keys) + " |")
-    import json
-
     print(json.dumps({k: agg[k] for k in keys}))
     return result
 
 
 def _figure(args):
-    from planning_eval.commands import figure_command
-
     return figure_command(data=args.data, out=args.out, token=args.token, auto=args.auto, pred=args.pred,
                           split=args.split)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from planning_eval.baselines import BASELINES
-    from planning_eval.figures import FRAME_KINDS
-
     p = argparse.ArgumentParser(prog="eval.py", description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
     methods = ("box_overlap", "occupancy_vehicle", "occupancy_vehicle_pedestrian")
@@ -117,8 +113,6 @@ def build_parser() -> argparse.ArgumentParser:
                    help="prediction pickle (as for score: numpy arrays and builtin containers only)")
     f.add_argument("--out", required=True)
     f.set_defaults(handler="figure")
-
-    from planning_eval.closed_loop import PLANNERS
 
     cl = sub.add_parser("closed-loop", help="drive synthetic episodes with a checkpoint or a baseline "
                                             "(planning_eval.closed_loop): collisions, progress, drift, comfort")

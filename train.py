@@ -1,22 +1,24 @@
-"""Train a planner: ``python train.py --method {sft,gkd,rl} --config PRESET --data DIR --model PRESET_OR_CKPT
+"""Train a planner: ``python train.py --method METHOD --config PRESET --data DIR --model PRESET_OR_CKPT
 [--teacher CKPT] --out RUN [--resume DIR] [--section.field=value ...]`` (also under torchrun).
 
 ``--dry-run [--world-size N]`` builds the configured models on the meta device and prints parameter
-counts, the FSDP layout and a per-GPU memory estimate (distill/training/dryrun.py), without weights or a GPU.
+counts, the FSDP layout and a per-GPU memory estimate (docs/memory_plan.md), without weights or a GPU.
 
 Outputs: ``RUN/epoch_<k>/`` (and ``RUN/step_<n>/``) HF model directories with the tokenizer,
-``run_config.json`` and the resume state; ``RUN/metrics.jsonl``. See distill/training/trainer.py.
+``run_config.json`` and the resume state; ``RUN/metrics.jsonl``. See docs/training.md.
 """
 import argparse
 import dataclasses
 import sys
 
+from distill.training import methods
+from distill.training.config import apply_overrides, describe
+from distill.training.dryrun import dry_run
+from distill.training.presets import RUN_PRESETS, build_preset
+from distill.training.trainer import main_entry
+
 
 def parse_args(argv=None):
-    from distill.training.config import METHODS, apply_overrides, describe
-    from distill.training.methods import METHODS as METHOD_TABLE
-    from distill.training.presets import RUN_PRESETS, build_preset
-
     if argv is not None and "--help-config" in argv or argv is None and "--help-config" in sys.argv[1:]:
         print(describe())
         raise SystemExit(0)
@@ -24,11 +26,12 @@ def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 epilog="Any --section.field=value overrides a config field; --help-config lists "
                                        "them all with their defaults and meaning (distill/training/config.py).")
-    p.add_argument("--method", required=True, help="; ".join(f"{m.name}: {m.doc}" for m in METHOD_TABLE.values()))
+    p.add_argument("--method", required=True, help="; ".join(f"{m.name}: {m.doc}" for m in methods.METHODS.values()))
     p.add_argument("--config", default="tiny", help=f"run preset: {list(RUN_PRESETS)}")
     p.add_argument("--data", default=None, help="directory with train.json (planning_eval.synthetic layout)")
     p.add_argument("--model", required=True, help="student: model preset name or HF model directory")
-    p.add_argument("--teacher", default=None, help="teacher checkpoint directory (gkd, rl)")
+    p.add_argument("--teacher", default=None,
+                   help=f"teacher checkpoint directory ({', '.join(methods.names(lambda m: m.needs_teacher))})")
     p.add_argument("--out", default=None, help="run directory")
     p.add_argument("--resume", default=None, help="checkpoint (or run) directory to continue")
     p.add_argument("--overwrite", action="store_true",
@@ -38,8 +41,8 @@ def parse_args(argv=None):
     p.add_argument("--dry-run", action="store_true", help="print parameters, FSDP layout and memory; train nothing")
     p.add_argument("--world-size", type=int, default=8, help="GPUs the dry run plans for")
     args, overrides = p.parse_known_args(argv)
-    if args.method not in METHODS:
-        p.error(f"unknown method {args.method!r}: expected one of {list(METHODS)}")
+    if args.method not in methods.METHODS:
+        p.error(f"unknown method {args.method!r}: expected one of {methods.names()}")
     if not args.dry_run and (args.data is None or args.out is None):
         p.error("--data and --out are required (except with --dry-run)")
     try:
@@ -54,11 +57,7 @@ def parse_args(argv=None):
 def main(argv=None):
     cfg, args = parse_args(argv)
     if args.dry_run:
-        from distill.training.dryrun import dry_run
-
         return dry_run(cfg, world_size=args.world_size)
-    from distill.training.trainer import main_entry
-
     return main_entry(cfg, resume=args.resume, overwrite=args.overwrite, allow_data_change=args.allow_data_change)
 
 

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from distill.training.config import apply_overrides, config_diff, format_config, from_dict, to_dict
+from distill.training.config import RunConfig, apply_overrides, config_diff, format_config, from_dict, to_dict
 from distill.training.presets import build_preset, model_preset, paper_gkd, paper_rl, paper_teacher_sft, tiny
 
 
@@ -89,12 +89,14 @@ def test_model_presets():
 
 
 def test_one_table_of_methods():
-    from distill.training.config import METHODS as CONFIG_METHODS
     from distill.training.methods import METHODS, method
 
-    assert tuple(METHODS) == CONFIG_METHODS
-    assert {m.name: (m.needs_teacher, m.on_policy) for m in METHODS.values()} == {
-        "sft": (False, "never"), "gkd": (True, "mixed"), "rl": (True, "always")}
+    assert {m.name: (m.needs_teacher, m.on_policy, m.teacher_answers, m.prompt_loss, m.paper)
+            for m in METHODS.values()} == {
+        "sft": (False, "never", False, True, "paper_teacher_sft"), "gkd": (True, "mixed", True, False, "paper_gkd"),
+        "rl": (True, "always", False, False, "paper_rl")}
+    with pytest.raises(ValueError, match=r"run.method must be one of \('sft', 'gkd', 'rl'\), got 'dpo'"):
+        RunConfig(method="dpo")
     with pytest.raises(ValueError, match="unknown method 'dpo'"):
         method("dpo")
 

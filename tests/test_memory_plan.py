@@ -232,8 +232,8 @@ def test_fused_kernel_buffers_are_a_measurement(dtype):
     their gradient, the fp32 weight-gradient accumulator)."""
     from torch.profiler import ProfilerActivity, profile
 
-    import losses
-    from distill.training.dryrun import FUSED_KERNEL_BUFFERS
+    from distill.training.methods import METHODS, LossInputs
+    from distill.training.presets import tiny
 
     V, H, K, N, C = 2048, 32, 48, 256, 128
     g = torch.Generator().manual_seed(0)
@@ -241,19 +241,14 @@ def test_fused_kernel_buffers_are_a_measurement(dtype):
               torch.randn(V, H, generator=g).to(dtype).requires_grad_(True))
     ht, wt = torch.randn(N, K, generator=g).to(dtype), torch.randn(V, K, generator=g).to(dtype)
     y, mask = torch.randint(0, V, (N,), generator=g), torch.ones(N, dtype=torch.bool)
-    calls = {
-        "sft": (lambda: losses.fused_linear_cross_entropy(hs, ws, y, mask, chunk_size=C, return_metrics=True), 0),
-        "gkd": (lambda: losses.fused_linear_jsd(hs, ws, ht, wt, mask, beta=0.5, tokens=y, chunk_size=C,
-                                                return_metrics=True), K),
-        "rl": (lambda: losses.fused_linear_advantage(hs, ws, ht, wt, y, mask, temperature=0.7, chunk_size=C,
-                                                     return_metrics=True), K),
-    }
-    for name, (call, k) in calls.items():
+    for name, m in METHODS.items():  # each entry's loss, as the trainer calls it
+        k = K if m.needs_teacher else 0
+        inputs = LossInputs(hs, ws, ht if k else None, wt if k else None, y, mask, None, None, C)
         with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
-            call()
+            m.loss(inputs, tiny(name))
         rise = _rise(_alloc_events(prof)[0])
         fixed = 4 * V * H + N * (2 * H + k) * hs.element_size() + 16 * N  # + row indices and targets (int64)
-        assert (rise - fixed) / (C * V * 4) == pytest.approx(FUSED_KERNEL_BUFFERS[name], abs=0.05), name
+        assert (rise - fixed) / (C * V * 4) == pytest.approx(m.loss_buffers, abs=0.05), name
 
 
 # ---- the plan against the step -------------------------------------------------------------------

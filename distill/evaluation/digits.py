@@ -26,6 +26,11 @@ import re
 import numpy as np
 import torch
 
+from distill.qwen3.model import CausalLM
+from distill.qwen3.tokenizer import load_tokenizer
+from distill.training.data import collate, load_examples
+from planning_eval.layout import split_file
+
 __all__ = ["digit_losses", "main"]
 
 _NUM = re.compile(r"-?(\d+)\.(\d+)")
@@ -68,8 +73,6 @@ def _token_class(classes: dict, pos: int, piece: str) -> tuple[int, int, int] | 
 @torch.no_grad()
 def digit_losses(model, tokenizer, examples, *, batch_size: int = 8) -> dict:
     """Sums and counts of answer-token NLL per (waypoint, coordinate, digit kind) and ``other``."""
-    from distill.training.data import collate
-
     total, count = np.zeros((6, 2, len(KINDS))), np.zeros((6, 2, len(KINDS)))
     other = [0.0, 0]
     pad = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else 0
@@ -106,11 +109,6 @@ def main(argv=None) -> dict:
     p.add_argument("--split", default="val")
     p.add_argument("--limit", type=int, default=64, help="first N examples of the split (default 64)")
     args = p.parse_args(argv)
-
-    from distill.qwen3.model import CausalLM
-    from distill.qwen3.tokenizer import load_tokenizer
-    from distill.training.data import load_examples
-    from planning_eval.layout import split_file
 
     model = CausalLM.from_pretrained(args.checkpoint).eval()
     tok = load_tokenizer(args.checkpoint)

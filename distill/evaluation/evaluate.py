@@ -33,14 +33,16 @@ import torch
 
 import planning_eval
 import rollout
+from distill.qwen3.config import Qwen3Config
 from distill.qwen3.model import CausalLM
 from distill.qwen3.tokenizer import eos_token_ids, load_tokenizer, pad_token_id
 from distill.training.data import render
 from planning_eval import layout
+from planning_eval.files import writable_directory
 from planning_eval.loaders import write_json, write_jsonl, write_pickle
 from planning_eval.metrics import format_table, score
 
-__all__ = ["gt_dir_for", "generate_answers", "evaluate_checkpoint", "main", "check_context_length"]
+__all__ = ["generate_answers", "evaluate_checkpoint", "main", "check_context_length"]
 
 
 def check_context_length(prompt_lengths: list[int], max_new_tokens: int, max_positions: int, where: str,
@@ -58,18 +60,12 @@ def check_context_length(prompt_lengths: list[int], max_new_tokens: int, max_pos
                          f"max_position_embeddings={max_positions} ({where}); lower --max-new-tokens")
 
 
-def gt_dir_for(data_dir: str | os.PathLike, split: str) -> Path:
-    """``planning_eval.layout.gt_dir(data_dir, split, must_exist=True)`` (``gt`` for val,
-    ``gt_<split>`` otherwise; ``FileNotFoundError`` when missing). Kept for existing callers."""
-    return layout.gt_dir(data_dir, split, must_exist=True)
-
-
 def generate_answers(model, tokenizer, prompts: list[str], *, max_new_tokens: int = 512,
                      batch_size: int = 16, progress: bool = True, desc: str = "generate",
                      cuda_graph: bool | None = None) -> list[str]:
     """Greedy answers (decoded, EOS stripped) for prompt texts, in the input order. ``cuda_graph``:
     ``rollout.generate``'s, None = on when the model is on a CUDA device."""
-    from tqdm.auto import tqdm
+    from tqdm.auto import tqdm  # optional heavy import, only when answers are generated
 
     ids = tokenizer(prompts, add_special_tokens=False)["input_ids"]
     limit = getattr(getattr(model, "config", None), "max_position_embeddings", None)
@@ -100,9 +96,6 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, data_dir: str | os.PathLi
     """Generate, parse and score one checkpoint on ``DATA/<split>.json``; returns the metrics dict
     (with ``"checkpoint"``, ``"split"`` and ``"generate_seconds"`` added). ``cuda_graph``: None =
     CUDA graphs on when ``device`` is CUDA (``generate_answers``)."""
-    from distill.qwen3.config import Qwen3Config
-    from planning_eval.files import writable_directory
-
     data_dir = Path(data_dir)
     for name, value in (("limit", limit), ("batch_size", batch_size), ("max_new_tokens", max_new_tokens)):
         if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):

@@ -1,49 +1,12 @@
 """Chat templates: which one a run renders with, how it is recognised, and how it travels.
 
-Two templates (``data.chat_template``):
-
-* ``qwen3_nothink``, the paper's (LLaMA-Factory's template of that name): plain ChatML,
-  ``<|im_start|>system\\n{S}<|im_end|>\\n<|im_start|>user\\n{U}<|im_end|>\\n<|im_start|>assistant\\n``
-  then the answer ``{A}<|im_end|>\\n``; no think block anywhere.
-* ``qwen3``: Qwen3's stock template with thinking disabled, whose generation prompt and last
-  assistant turn carry an empty think block, ``<|im_start|>assistant\\n<think>\\n\\n</think>\\n\\n``.
-  A real Qwen3 tokenizer keeps its own stock template under this choice; a tokenizer trained here
-  gets ``QWEN3_TEMPLATE``, which renders system / user / assistant chats the same way.
-
-Rules (``distill.training.run_setup``):
-  1. SFT runs render with the configured template; it is set on the tokenizer, so every checkpoint
-     saves it (``chat_template.jinja`` and ``tokenizer_config.json``) and
-     ``transformers.AutoTokenizer`` renders exactly what was trained.
-  2. Distillation runs (gkd, rl) render with the teacher's saved template, which must be of the
-     configured kind. A student directory whose template differs from the teacher's is an error,
-     unless ``model.adopt_teacher_template`` says to use the teacher's (logged): the paper copies
-     the teacher's template into the student's directory.
-  3. Evaluation renders with the checkpoint's own saved template, which after training is the
-     teacher's.
-
-A template is recognised (``template_kind``) by its exact text when it is one this module writes,
-else by what it renders for a set of probe chats shaped like the project's (system / user /
-assistant, with and without the generation prompt, multi-turn, without a system turn, a
-GPT-Driver-like frame, a long prompt, unusual characters): every rendering must equal the kind's
-own, so a template that renders a short probe like ``qwen3`` but changes real prompts is of no
-kind, while a real Qwen3 checkpoint's long stock template still counts as ``qwen3``. The probes
-avoid what Qwen3's stock template treats specially (think tags in an answer, an answer starting
-with a newline, tool turns), where it and ``QWEN3_TEMPLATE`` part ways on purpose.
-
-A probe is rendered twice: first by ``render_bounded``, a sandbox like transformers' (the same
-Jinja options, filters and globals) that counts the steps of a rendering (loop iterations,
-calls, filters) and stops one past ``RENDER_STEP_LIMIT`` with a ``ChatTemplateError``, so a
-template that never finishes is an error naming the cause instead of a hung run; then, once it
-has finished there, by the tokenizer's ``apply_chat_template``, the rendering training uses.
-A rendering in a thread with a timeout would leave the thread spinning; a step count stops the
-work itself.
-
-What is supervised around the end of an answer: every token the template writes for the
-assistant turn after the generation prompt, on ground-truth rows ``{A}<|im_end|>\\n`` (the ``\\n``
-included, as LLaMA-Factory's and TRL's collators label it); on sampled rows the tokens up to and
-including the first stop token (``<|im_end|>``), since the sampler stops there and never writes
-the ``\\n``. The extra ``\\n`` is a constant the model learns to follow ``<|im_end|>`` with; no
-generation reads it, because every generation stops at ``<|im_end|>``.
+``CHAT_TEMPLATES``: ``qwen3_nothink`` (the paper's plain ChatML) and ``qwen3`` (Qwen3's stock template,
+thinking off). ``set_chat_template`` gives a tokenizer one (rule 1: a run without a teacher);
+``check_student_template`` holds a student directory to the teacher's (rule 2);
+``template_kind`` recognises a template by its text or by its renderings of probe chats, first
+through ``render_bounded``, a transformers-like Jinja sandbox that stops a rendering past
+``RENDER_STEP_LIMIT`` steps with a ``ChatTemplateError``. The templates, the rules, the probes and
+what is supervised around the end of an answer are in docs/training.md ("Chat templates").
 """
 from __future__ import annotations
 
@@ -52,6 +15,12 @@ import functools
 import json
 import re
 from datetime import datetime
+
+import jinja2
+from jinja2 import nodes
+from jinja2.compiler import CodeGenerator
+from jinja2.ext import Extension, loopcontrols
+from jinja2.sandbox import MAX_RANGE, ImmutableSandboxedEnvironment
 
 __all__ = ["CHAT_TEMPLATES", "QWEN3_NOTHINK_TEMPLATE", "QWEN3_TEMPLATE", "ChatTemplateError", "RENDER_STEP_LIMIT",
            "render_bounded", "template_kind", "set_chat_template", "check_student_template"]
@@ -128,96 +97,103 @@ class _Counted:
         return len(self._iterable)
 
 
+class _CountingCodeGenerator(CodeGenerator):
+    """Wraps every ``{% for %}`` iterable in the counting filter (so a template cannot shadow it)."""
+
+    def visit_Template(self, node, frame=None):
+        for loop in node.find_all(nodes.For):  # before the filters a template uses are collected
+            loop.iter = nodes.Filter(loop.iter, _STEP_FILTER, [], [], None, None)
+        super().visit_Template(node, frame)
+
+
+class _GenerationTag(Extension):
+    """``{% generation %}...{% endgeneration %}`` (transformers marks assistant text with it):
+    renders its body unchanged."""
+
+    tags = {"generation"}
+
+    def parse(self, parser):
+        lineno = next(parser.stream).lineno
+        body = parser.parse_statements(("name:endgeneration",), drop_needle=True)
+        return nodes.CallBlock(self.call_method("_body"), [], [], body).set_lineno(lineno)
+
+    def _body(self, caller):
+        return caller()
+
+
+_WIDTH = re.compile(r"%[-#0 +]*(\*|\d{7,})|%[-#0 +]*\d*\.(\*|\d{7,})")  # a '%' width or precision: '*' or huge
+
+
+class _BoundedSandbox(ImmutableSandboxedEnvironment):
+    """transformers' immutable sandbox, counting a step per call and binary operator; ``*`` / ``**``
+    / string ``%`` refuse results beyond the size limit."""
+
+    code_generator_class = _CountingCodeGenerator
+    intercepted_binops = frozenset({"*", "**", "%"})
+
+    def call(__self, __context, __obj, *args, **kwargs):  # noqa: N805 (jinja's signature)
+        _step()
+        return super().call(__context, __obj, *args, **kwargs)
+
+    def call_binop(self, context, operator, left, right):
+        _step()
+        if operator == "*":
+            for seq, n in ((left, right), (right, left)):
+                if isinstance(seq, (str, list, tuple)) and isinstance(n, int) and len(seq) * n > _SIZE_LIMIT:
+                    raise ChatTemplateError(f"chat template builds a value of {len(seq) * n} items with '*' "
+                                            f"(more than {_SIZE_LIMIT})")
+        elif operator == "**" and isinstance(left, int) and isinstance(right, int) and abs(right) > 1000:
+            raise ChatTemplateError(f"chat template raises to the power {right} (more than 1000)")
+        elif operator == "%" and isinstance(left, str) and _WIDTH.search(left):
+            raise ChatTemplateError("chat template formats with '%' to a width or precision that is '*' "
+                                    "or a million or more")
+        return super().call_binop(context, operator, left, right)
+
+
+def _counted_filter(name, f):
+    """``f`` costing a step per call and refusing an int argument above the size limit."""
+    skip = 1 if getattr(f, "jinja_pass_arg", None) is None else 2  # the value, after a context Jinja passes
+
+    @functools.wraps(f)  # keeps jinja_pass_arg, so Jinja still passes the context / environment
+    def run(*args, **kwargs):
+        _step()
+        for a in list(args[skip:]) + list(kwargs.values()):
+            if isinstance(a, int) and not isinstance(a, bool) and abs(a) > _SIZE_LIMIT:
+                raise ChatTemplateError(f"chat template passes {a} to the filter {name!r} "
+                                        f"(more than {_SIZE_LIMIT})")
+        return f(*args, **kwargs)
+    return run
+
+
+def _bounded_range(*args):
+    r = range(*args)
+    if len(r) > MAX_RANGE:  # the sandbox's own limit, an OverflowError there
+        raise ChatTemplateError(f"chat template loops over range{args} ({len(r)} items, more than {MAX_RANGE})")
+    return r
+
+
+def _raise_exception(message):
+    raise jinja2.exceptions.TemplateError(message)
+
+
+def _tojson(x, ensure_ascii=False, indent=None, separators=None, sort_keys=False):
+    return json.dumps(x, ensure_ascii=ensure_ascii, indent=indent, separators=separators, sort_keys=sort_keys)
+
+
 @functools.lru_cache(maxsize=1)
 def _environment():
     """A Jinja sandbox that renders as transformers' chat-template sandbox does (immutable sandbox,
     trim_blocks, lstrip_blocks, loop controls, the ``generation`` tag, ``tojson``, ``raise_exception``,
     ``strftime_now``) and counts the steps of each rendering: every ``{% for %}`` iterable passes
-    through a counting filter (added by the code generator, so a template cannot shadow it), every
-    call and every filter costs a step, a filter refuses an int argument above a million (``slice``,
-    ``batch``, ``center`` and ``indent`` would loop or allocate that much), and ``*`` / ``**`` / string
-    ``%`` refuse results beyond the size limit."""
-    import jinja2
-    from jinja2 import nodes
-    from jinja2.compiler import CodeGenerator
-    from jinja2.ext import Extension, loopcontrols
-    from jinja2.sandbox import MAX_RANGE, ImmutableSandboxedEnvironment
-
-    class CountingCodeGenerator(CodeGenerator):
-        def visit_Template(self, node, frame=None):
-            for loop in node.find_all(nodes.For):  # before the filters a template uses are collected
-                loop.iter = nodes.Filter(loop.iter, _STEP_FILTER, [], [], None, None)
-            super().visit_Template(node, frame)
-
-    class GenerationTag(Extension):
-        """``{% generation %}...{% endgeneration %}`` (transformers marks assistant text with it):
-        renders its body unchanged."""
-
-        tags = {"generation"}
-
-        def parse(self, parser):
-            lineno = next(parser.stream).lineno
-            body = parser.parse_statements(("name:endgeneration",), drop_needle=True)
-            return nodes.CallBlock(self.call_method("_body"), [], [], body).set_lineno(lineno)
-
-        def _body(self, caller):
-            return caller()
-
-    width = re.compile(r"%[-#0 +]*(\*|\d{7,})|%[-#0 +]*\d*\.(\*|\d{7,})")
-
-    class BoundedSandbox(ImmutableSandboxedEnvironment):
-        code_generator_class = CountingCodeGenerator
-        intercepted_binops = frozenset({"*", "**", "%"})
-
-        def call(__self, __context, __obj, *args, **kwargs):  # noqa: N805 (jinja's signature)
-            _step()
-            return super().call(__context, __obj, *args, **kwargs)
-
-        def call_binop(self, context, operator, left, right):
-            _step()
-            if operator == "*":
-                for seq, n in ((left, right), (right, left)):
-                    if isinstance(seq, (str, list, tuple)) and isinstance(n, int) and len(seq) * n > _SIZE_LIMIT:
-                        raise ChatTemplateError(f"chat template builds a value of {len(seq) * n} items with '*' "
-                                                f"(more than {_SIZE_LIMIT})")
-            elif operator == "**" and isinstance(left, int) and isinstance(right, int) and abs(right) > 1000:
-                raise ChatTemplateError(f"chat template raises to the power {right} (more than 1000)")
-            elif operator == "%" and isinstance(left, str) and width.search(left):
-                raise ChatTemplateError("chat template formats with '%' to a width or precision that is '*' "
-                                        "or a million or more")
-            return super().call_binop(context, operator, left, right)
-
-    def counted_filter(name, f):
-        skip = 1 if getattr(f, "jinja_pass_arg", None) is None else 2  # the value, after a context Jinja passes
-
-        @functools.wraps(f)  # keeps jinja_pass_arg, so Jinja still passes the context / environment
-        def run(*args, **kwargs):
-            _step()
-            for a in list(args[skip:]) + list(kwargs.values()):
-                if isinstance(a, int) and not isinstance(a, bool) and abs(a) > _SIZE_LIMIT:
-                    raise ChatTemplateError(f"chat template passes {a} to the filter {name!r} "
-                                            f"(more than {_SIZE_LIMIT})")
-            return f(*args, **kwargs)
-        return run
-
-    def bounded_range(*args):
-        r = range(*args)
-        if len(r) > MAX_RANGE:  # the sandbox's own limit, an OverflowError there
-            raise ChatTemplateError(f"chat template loops over range{args} ({len(r)} items, more than {MAX_RANGE})")
-        return r
-
-    def raise_exception(message):
-        raise jinja2.exceptions.TemplateError(message)
-
-    def tojson(x, ensure_ascii=False, indent=None, separators=None, sort_keys=False):
-        return json.dumps(x, ensure_ascii=ensure_ascii, indent=indent, separators=separators, sort_keys=sort_keys)
-
-    env = BoundedSandbox(trim_blocks=True, lstrip_blocks=True, extensions=[GenerationTag, loopcontrols])
-    env.filters["tojson"] = tojson
-    env.filters = {name: counted_filter(name, f) for name, f in env.filters.items()}
+    through a counting filter, every call and every filter costs a step, a filter refuses an int
+    argument above a million (``slice``, ``batch``, ``center`` and ``indent`` would loop or allocate
+    that much), and ``*`` / ``**`` / string ``%`` refuse results beyond the size limit."""
+    env = _BoundedSandbox(trim_blocks=True, lstrip_blocks=True, extensions=[_GenerationTag, loopcontrols])
+    env.filters["tojson"] = _tojson
+    env.filters = {name: _counted_filter(name, f) for name, f in env.filters.items()}
     env.filters[_STEP_FILTER] = _Counted
-    env.globals["range"] = bounded_range
-    env.globals["raise_exception"] = raise_exception
+    env.globals["range"] = _bounded_range
+    env.globals["raise_exception"] = _raise_exception
     env.globals["strftime_now"] = lambda fmt: datetime.now().strftime(fmt)
     return env
 
@@ -292,8 +268,8 @@ def _expected(kind: str) -> tuple[str, ...]:
 
 def template_kind(tokenizer, template: str | None = None) -> str | None:
     """``"qwen3_nothink"`` or ``"qwen3"`` when ``template`` (default: the tokenizer's own) is that
-    kind's text, or renders every probe chat as that kind does (module docstring), else None.
-    Raises ChatTemplateError for a template that does not finish rendering a probe."""
+    kind's text, or renders every probe chat as that kind does (docs/training.md, "Chat templates"),
+    else None. Raises ChatTemplateError for a template that does not finish rendering a probe."""
     template = template if template is not None else getattr(tokenizer, "chat_template", None)
     if not template or not isinstance(template, str):
         return None

@@ -1,28 +1,20 @@
 """The Qwen3 model configuration: ``Qwen3Config``, HF ``config.json`` in and out.
 
-One place for the config type, so the model (``distill.qwen3.model``) and its checkpoint I/O
-(``distill.qwen3.hf_io``) both depend on it and not on each other:
-``distill.qwen3.model`` -> ``distill.qwen3.hf_io`` -> ``distill.qwen3.config``. ``distill.qwen3.model``
-re-exports ``Qwen3Config`` (``from distill.qwen3.model import Qwen3Config`` is the usual spelling).
+One place for the config type, so the model (``distill.qwen3.model``, which re-exports it) and its
+checkpoint I/O (``distill.qwen3.hf_io``) both depend on it and not on each other.
 
 Contract:
   * Fields carry their HF names; ``__post_init__`` refuses a shape or an option whose math the
-    model does not implement (sliding window, non-SiLU activations, attention dropout) with a
-    ``ValueError`` naming the field, instead of approximating it.
+    model does not implement, with a ``ValueError`` naming the field.
   * ``Qwen3Config.from_hf_dict(d, source)`` reads a config dict as transformers' Qwen3Config reads
-    the same dict (transformers 4.5x ``rope_theta`` / ``rope_scaling`` and 5.x ``rope_parameters``
-    style): the shape fields (``HF_REQUIRED``) must be present, since transformers' defaults for
-    them describe no checkpoint that could be in the folder; every other field we use, when
-    absent, takes transformers' Qwen3Config default (``HF_DEFAULTS``; e.g. RoPE theta 10,000, not
-    this dataclass's 1e6), so both read the same model from one folder. Other architectures, code
-    shipped with the checkpoint (``auto_map``), quantized checkpoints and RoPE types other than
-    ``default`` are ``ValueError``s naming ``source`` and the field. ``Qwen3Config.from_json(path)``
-    reads a ``config.json`` or a directory holding one (``FileNotFoundError`` / ``ValueError``
-    naming the file); ``read_config_json(path)`` is its first step alone (valid JSON, model_type
-    qwen3, no ``auto_map``), the check to make before transformers opens a folder.
-  * ``config.to_hf_dict()`` is a ``config.json`` that ``transformers`` (4.51+ and 5.x) loads as a
+    it: the shape fields (``HF_REQUIRED``) must be present, every other field we use takes
+    transformers' default when absent (``HF_DEFAULTS``); other architectures, ``auto_map``,
+    quantized checkpoints and other RoPE types are ``ValueError``s naming ``source`` and the field.
+  * ``Qwen3Config.from_json(path)`` reads a ``config.json`` (or a directory holding one);
+    ``read_config_json(path)`` is its first step alone, the check to make before transformers
+    opens a folder. ``config.to_hf_dict()`` is a ``config.json`` transformers loads as a
     ``Qwen3ForCausalLM``.
-Imports the standard library only.
+The details are in docs/training.md ("The model config"). Imports the standard library only.
 """
 from __future__ import annotations
 

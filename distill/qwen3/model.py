@@ -1,52 +1,17 @@
 """A from-scratch Qwen3 decoder (``Qwen3ForCausalLM``-compatible) for training and cached decoding.
 
-Architecture (one block, x of shape (B, T, H); HF Qwen3 conventions throughout):
-
-    h = x + o_proj(Attn(RoPE(q_norm(q_proj(n1(x)))), RoPE(k_norm(k_proj(n1(x)))), v_proj(n1(x))))
-    y = h + down_proj(silu(gate_proj(n2(h))) * up_proj(n2(h)))
-
-with n1/n2 = RMSNorm(x) = w * x / sqrt(mean(x^2) + eps) (normalised in fp32, cast back, then scaled),
-q_norm/k_norm RMSNorms over head_dim applied per head before RoPE, grouped-query attention
-(num_attention_heads / num_key_value_heads query heads share one K/V head), RoPE with
-inv_freq_i = theta^(-2i/D) in the rotate_half layout (first half / second half of head_dim), and a
-final RMSNorm followed by the LM head (tied to the embedding when ``tie_word_embeddings``).
-
 Contracts (docs/interfaces.md):
-  * ``model(input_ids, attention_mask=None, position_ids=None) -> logits (B, T, V)`` in the model dtype.
-    With an attention_mask (1 = real token) and no position_ids, positions are cumsum(mask) - 1,
-    clamped at 0, so left padding works; pad keys are masked out of every query.
+  * ``model(input_ids, attention_mask=None, position_ids=None) -> logits (B, T, V)`` in the model
+    dtype; with an attention_mask and no position_ids, positions are cumsum(mask) - 1 (left padding).
   * ``model.hidden_states(...) -> (B, T, H)`` after the final norm; ``model.lm_head_weight -> (V, H)``.
-  * ``model.forward_cached(input_ids, position_ids, cache, last_only=False)`` (= ``model(input_ids,
-    position_ids=..., cache=cache, last_only=...)``) implements the cached decoding contract
-    documented in ``rollout/sampler.py`` (each attention layer calls ``cache.update(layer_idx, k, v)``
-    and attends with the keys, values and mask it returns); ``model.kv_layout()`` sizes the cache.
-  * ``model(..., return_hidden=True)`` = ``model.hidden_states(...)`` through ``__call__`` (so FSDP2
-    root hooks fire).
+  * ``model.forward_cached(input_ids, position_ids, cache, last_only=False)`` implements the cached
+    decoding contract of ``rollout/sampler.py``; ``model.kv_layout()`` sizes the cache.
   * ``model.layers`` holds the decoder blocks (the FSDP units); ``model.gradient_checkpointing = True``
-    recomputes each block in backward (torch.utils.checkpoint, non-reentrant).
-
-Deliberate deviations from HF:
-  1. Every query may always attend to its own position, so a row (or query) that is pure padding
-     yields finite garbage instead of NaN; real tokens are unaffected.
-  2. Unsupported options (sliding window, rope scaling, non-SiLU activations, attention dropout)
-     raise ``ValueError`` instead of being approximated.
-  3. Decoding speed-ups, same math: a one-token GQA step folds each KV head's query group into the
-     query axis (no K/V repeat); on CPU the cached path multiplies by transposed weight copies
-     kept in the rollout cache's ``scratch`` (one rollout's lifetime), as MKL's skinny x @ W^T is
-     ~1.7x slower. In fp32 inference on the CPU the cached forward is fused further
-     (``DecoderLayer._forward_cached_cpu``; bit-identical floats, tests/test_rollout.py): one matmul
-     for q, k, v and one for gate and up (concatenated transposed weights: the same columns),
-     q and k normalised and rotated as one block of heads, and the mask in SDPA's additive form
-     built once per forward (``KVCache.sdpa_mask``; a shared-prefix block runs ``is_causal``).
-  4. fp32 RMSNorm uses the fused F.rms_norm; other dtypes normalise in fp32 and cast back before
-     the weight, as HF does.
-  5. The prefill's SDPA (padding mask, GQA): on a GPU the K/V heads are expanded for it (flash
-     and memory-efficient kernels reject a mask with unequal head counts, which left the math
-     kernel); on the CPU the flash kernel already takes that combination, bit-identical to
-     expanded heads and no faster with them (BENCHMARKS.md, E2), so it is left as is.
-Checkpoint reading/writing (HF directory layout, safetensors) lives in ``distill/qwen3/hf_io.py``,
-the config type in ``distill/qwen3/config.py`` (re-exported here); imports point
-``model`` -> ``checkpoint_io`` -> ``qwen3_config``, never back.
+    recomputes each block in backward.
+The architecture's equations and the deliberate deviations from HF (self-attention of pure padding,
+refused options, the CPU decode's fused and transposed weights, RMSNorm, the prefill's SDPA) are
+in docs/training.md ("The Qwen3 model"). Checkpoint I/O lives in ``distill.qwen3.hf_io``, the config
+type in ``distill.qwen3.config`` (re-exported here); imports point model -> hf_io -> config.
 """
 from __future__ import annotations
 

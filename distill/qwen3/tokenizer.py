@@ -24,6 +24,8 @@ import shutil
 import tempfile
 from typing import Iterable
 
+from tokenizers import Regex, Tokenizer, decoders, models, normalizers, pre_tokenizers, trainers
+
 from distill.qwen3.chat import CHAT_TEMPLATES, ChatTemplateError, set_chat_template, template_kind
 from distill.qwen3.config import read_config_json, refuse_auto_map
 
@@ -49,8 +51,7 @@ def train_tokenizer(texts: Iterable[str], vocab_size: int = 1024, numbers: str =
     ``numbers``: ``"digits"`` (Qwen's rule, every digit its own piece) or ``"decimal"`` (a number's
     integer digits are one piece and its decimal point with the next two digits another, so BPE can give
     ``.07`` a token of its own)."""
-    from tokenizers import Regex, Tokenizer, decoders, models, normalizers, pre_tokenizers, trainers
-    from transformers import PreTrainedTokenizerFast
+    from transformers import PreTrainedTokenizerFast  # optional heavy import, only when a BPE is trained
 
     if chat_template not in CHAT_TEMPLATES:
         raise ValueError(f"chat_template must be one of {sorted(CHAT_TEMPLATES)}, got {chat_template!r}")
@@ -117,7 +118,7 @@ def load_tokenizer(path: str | os.PathLike):
     refuse_auto_map``), and transformers is told ``trust_remote_code=False``, so no code shipped in
     the folder runs and no prompt asks whether to run it. The chat template must finish rendering
     the probe chats (``distill.qwen3.chat.template_kind``; a ValueError naming the folder otherwise)."""
-    from transformers import AutoTokenizer
+    from transformers import AutoTokenizer  # optional heavy import, only when a tokenizer loads
 
     path = os.fspath(path)
     if not os.path.isdir(path):

@@ -1,65 +1,21 @@
 """Training checkpoints: an HF model directory plus the state to resume exactly.
 
-Layout of ``RUN/epoch_<k>/`` and ``RUN/step_<n>/`` (layout 2, ``LAYOUT_VERSION``):
-  * ``config.json``, ``model.safetensors`` (``distill.qwen3.hf_io``: HF names, consolidated, loads in
-    ``transformers.AutoModelForCausalLM``), the tokenizer files and chat template. The weights' dtype
-    is ``checkpoint.dtype``: "source" (default) = the dtype that the student's source config.json
-    declares (bfloat16 for the Qwen3 releases, float32 for the model presets), or float32 / bfloat16;
-    config.json's ``dtype`` / ``torch_dtype`` says which;
-  * the stop tokens where ``transformers`` generation reads them, so a checkpoint generates
-    correctly outside the project: ``config.json`` has ``eos_token_id`` ``<|im_end|>`` and
-    ``pad_token_id`` ``<|endoftext|>`` (ids a loaded real Qwen3 config already had are kept), and
-    ``generation_config.json`` has the stop set (``<|im_end|>``, ``<|endoftext|>``), the pad id and
-    the run's sampling settings (do_sample, temperature, top_k, top_p, max_new_tokens), over the
-    fields of the source model's own generation_config.json (``base_generation``);
-  * ``run_config.json``: the resolved ``RunConfig``;
-  * ``checkpoint.json`` (``INFO_FILE``, written last): layout version, step, epoch, world size, the
-    safetensors dtype, the training data's fingerprint and ``resume`` (the resume folder's name, null
-    with ``checkpoint.save_state=false``). ``latest_checkpoint`` reads only this file;
-  * ``resume/`` (``RESUME_DIR``, with ``checkpoint.save_state``):
-      - ``dcp/``: a ``torch.distributed.checkpoint`` folder (``.metadata``, ``__<rank>_0.distcp``) with
-        ``{"model": fp32 master weights, "optim": AdamW state}``, FQN-keyed; each rank writes and reads
-        only its own shards, and DCP reshards on load, so it resumes on another world size;
-      - ``scheduler.pt`` (rank 0): the LR schedule's state;
-      - ``rng_<rank>.pt``: each rank's RNG states (torch CPU, CUDA of the rank's device, python,
-        numpy as tensors). A rank with no file of its own (resumed on more ranks) takes rank 0's.
-    The data position is the step: the batch plan of ``distill.training.batcher`` is a pure function of it.
-
-Written once per save: when an epoch checkpoint and a step checkpoint fall on the same step, the
-first name (``epoch_<k>``) is written and the second is a directory of hard links to its files
-(a copy where the filesystem has no hard links): one write of the weights and of the state, two
-complete directories that can be deleted or moved independently. Every writer of this project
-replaces files (temp + ``os.replace``) and never edits one in place, which is what hard links need.
-
-Atomic: the whole directory is written under a temporary name next to its destination
-(``.NAME.tmp-*``; rank 0 creates it and broadcasts its name, every rank writes its shards and RNG
-file into it) and moved into place by rank 0 with ``os.replace`` after all ranks have finished, so
-a killed run never leaves a half-written checkpoint under a final name; an older checkpoint of the
-same name is first moved aside (``.NAME.old-*``), and put back by ``distill.training.run_dir`` if the
-process died before the new one was in place. An error on any rank is raised on every rank. The
-waits are collectives under the process group's timeout (``dist.timeout_minutes``).
-
-The old layout (layout 1: one ``trainer_state.pt`` with the full, FQN-keyed optimizer, rank 0's RNG,
-no ``checkpoint.json``) still resumes: every rank loads the full optimizer state (host memory of a
-full AdamW state per rank), and the run's next checkpoints are written in layout 2.
-
-Reading a resume state runs no code from it: ``scheduler.pt``, ``rng_<rank>.pt`` and
-``trainer_state.pt`` load with ``torch.load(weights_only=True)``; the DCP folder loads through
-``distill.training.safe_dcp`` (``.metadata`` with an allow-list unpickler of DCP's own metadata classes, the
-shards' non-tensor entries with ``weights_only=True``); anything else is refused naming the file and
-the global. On resume (``load_resume_state`` with the run's ``total``) every field of
-``checkpoint.json`` must agree with the state next to it before anything is restored: the step with
-the LR schedule's ``last_epoch`` / ``_step_count`` and with AdamW's per-parameter ``step``, the epoch
-with step / the steps per epoch of the checkpoint's own config and data, the world size with the
-``rng_<rank>.pt`` and shard files, the dtype with model.safetensors' headers, and the step must not
-be past the run's total. A missing, truncated or corrupt file is an error naming it (and the other
-checkpoints that hold it as a hard link). ``latest_checkpoint`` passes over a newer checkpoint whose
-resume state is absent or damaged (``checkpoint_defect``) and reports each; a malformed
-``checkpoint.json`` and a refused ``.metadata`` are errors, never passed over.
+``RUN/epoch_<k>/`` and ``RUN/step_<n>/`` (layout 2, ``LAYOUT_VERSION``) hold ``config.json`` and
+``model.safetensors`` (``distill.qwen3.hf_io``; in ``checkpoint.dtype``), the tokenizer and chat
+template, ``generation_config.json`` (the stop set and the run's sampling), ``run_config.json``,
+``checkpoint.json`` (``INFO_FILE``, written last) and ``resume/`` (``RESUME_DIR``: the sharded DCP
+model and optimizer state, the scheduler, each rank's RNG). ``save_training_checkpoint`` writes
+one atomically (collective; a second name of the same step is hard links to the first);
+``load_resume_state`` restores it (collective; the old layout 1 too) after checking every field of
+``checkpoint.json`` against the state it describes, and runs no code from it
+(``distill.training.safe_dcp``, ``torch.load(weights_only=True)``); ``latest_checkpoint`` finds the
+newest that resumes, passing over damaged ones (``checkpoint_defect``). The layout, the atomic
+write, what a resume checks and refuses, and fault injection are in docs/checkpoints.md.
 """
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 import pickle
@@ -71,8 +27,15 @@ import warnings
 
 import numpy as np
 import torch
+import torch.distributed.checkpoint as dcp
 
+from distill.qwen3 import hf_io
+from distill.qwen3.config import Qwen3Config
+from distill.qwen3.tokenizer import eos_token_ids, pad_token_id, save_tokenizer
+from distill.training import distributed as dd
+from distill.training import safe_dcp
 from distill.training.config import RunConfig, from_dict, to_dict
+from distill.training.presets import MODEL_PRESETS, model_preset
 from planning_eval.files import atomic_write_text, disk_full, umask_mode
 
 __all__ = ["save_checkpoint", "save_training_checkpoint", "load_resume_state", "read_checkpoint_info",
@@ -96,10 +59,6 @@ _DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torc
 def with_stop_ids(model_config, tokenizer):
     """``model_config`` with ``eos_token_id`` = ``<|im_end|>`` and ``pad_token_id`` = ``<|endoftext|>``
     where they are unset (a real Qwen3 chat config already has its own, which are kept)."""
-    import dataclasses
-
-    from distill.qwen3.tokenizer import eos_token_ids, pad_token_id
-
     eos = model_config.eos_token_id if model_config.eos_token_id is not None else eos_token_ids(tokenizer)[0]
     pad = model_config.pad_token_id if model_config.pad_token_id is not None else pad_token_id(tokenizer)
     return dataclasses.replace(model_config, eos_token_id=eos, pad_token_id=pad)
@@ -109,8 +68,6 @@ def generation_config(tokenizer, sampling=None, base: dict | None = None) -> dic
     """The ``generation_config.json`` of a checkpoint: ``base`` (the source model's), then the stop
     set (ours first, any further ids of ``base`` kept), the pad id and, with a
     ``distill.training.config.SamplingConfig``, its sampling settings."""
-    from distill.qwen3.tokenizer import eos_token_ids, pad_token_id
-
     gen = dict(base or {})
     old = gen.get("eos_token_id")
     old = [] if old is None else [old] if isinstance(old, int) else list(old)
@@ -145,9 +102,6 @@ def export_dtype(choice: str, source: str) -> torch.dtype:
         return _DTYPES[choice]
     if choice != "source":
         raise ValueError(f"checkpoint.dtype must be one of ('source', 'float32', 'bfloat16'), got {choice!r}")
-    from distill.qwen3.config import Qwen3Config
-    from distill.training.presets import MODEL_PRESETS, model_preset
-
     declared = (model_preset(source) if source in MODEL_PRESETS else Qwen3Config.from_json(source)).torch_dtype
     if declared not in _DTYPES:
         raise ValueError(f"checkpoint.dtype=source: {source} declares dtype {declared!r}, which a checkpoint is not "
@@ -236,14 +190,9 @@ def _move_into_place(tmp: str, path: str) -> None:
 def _write_model_dir(tmp: str, path: str, *, model_state: dict, model_config, tokenizer, run_config,
                      base_generation) -> None:
     """The HF part of a checkpoint into ``tmp`` (``path``: its final name, for the fault points)."""
-    import dataclasses
-
-    from distill.qwen3.hf_io import save_hf_checkpoint
-    from distill.qwen3.tokenizer import save_tokenizer
-
     dtype = str(next(iter(model_state.values())).dtype).replace("torch.", "")
     config = dataclasses.replace(with_stop_ids(model_config, tokenizer), torch_dtype=dtype)
-    save_hf_checkpoint(tmp, config.to_hf_dict(), model_state)
+    hf_io.save_hf_checkpoint(tmp, config.to_hf_dict(), model_state)
     _fault_point(path, "weights")
     save_tokenizer(tokenizer, tmp)
     gen = generation_config(tokenizer, None if run_config is None else run_config.sampling, base_generation)
@@ -311,8 +260,6 @@ def _single_process_quiet():
 def _agree(failed: bool, d, what: str, error: BaseException | None) -> None:
     """Every rank learns whether any rank failed (a collective under the process group's timeout);
     then each raises: its own error, or one naming ``what`` and the other rank."""
-    from distill.training import distributed as dd
-
     if dd.any_rank(failed, d):
         if error is not None:
             raise error
@@ -336,10 +283,6 @@ def save_training_checkpoint(paths, *, model: torch.nn.Module, optim: torch.opti
         save_state: write ``resume/`` (False: a model directory with its checkpoint.json only).
         data_fingerprint: ``distill.training.run_dir.data_fingerprint`` of the training file.
     """
-    import torch.distributed.checkpoint as dcp
-
-    from distill.training import distributed as dd
-
     paths = [os.path.abspath(os.fspath(p)) for p in ([paths] if isinstance(paths, (str, os.PathLike)) else paths)]
     if not paths:
         raise ValueError("save_training_checkpoint: no path given")
@@ -493,8 +436,6 @@ def checkpoint_defect(path: str | os.PathLike) -> str | None:
     (allow-list unpickler), not the shards' contents. Raises for what is never passed over: a
     malformed ``checkpoint.json`` or one of another layout (``read_checkpoint_info``), and a
     ``.metadata`` refused for what it would run (``safe_dcp.ResumeStateRefused``)."""
-    from distill.training import safe_dcp
-
     path = os.fspath(path)
     info = read_checkpoint_info(path)
     if info is None:
@@ -529,8 +470,6 @@ def resumable(path: str | os.PathLike) -> bool:
 
 
 def _refuse(fn: str, what: str, recorded, found, where: str, path: str) -> ValueError:
-    from distill.training import safe_dcp
-
     return ValueError(f"--resume {path}: refused: {fn} says {what} {recorded!r}, but {where} has {found!r}; "
                       f"{INFO_FILE} does not describe the state next to it (edited, or files of two checkpoints "
                       f"mixed){safe_dcp.hard_link_note(fn, path)}")
@@ -564,8 +503,6 @@ def _check_info(path: str, info: dict, folder: str, total: int | None) -> None:
     any of the state is loaded: step <= the run's ``total``, epoch = step / the steps per epoch of
     the checkpoint's own config and data, the world size = its RNG files and shard files, dtype =
     model.safetensors'. ValueError naming the field, the files and both values."""
-    from distill.training import safe_dcp
-
     fn = os.path.join(path, INFO_FILE)
     step = info["step"]
     if total is not None and step > total:
@@ -598,13 +535,34 @@ def _check_info(path: str, info: dict, folder: str, total: int | None) -> None:
 
 def _agree_load(failed: bool, d, path: str, error: BaseException | None) -> None:
     """Every rank learns whether any rank failed to load ``path`` (a collective); then each raises."""
-    from distill.training import distributed as dd
-
     if dd.any_rank(failed, d):
         if error is not None:
             raise error
         raise RuntimeError(f"--resume {path}: loading the resume state failed on another rank (its log has the "
                            "error)")
+
+
+def _load_layout1(path: str, *, model, optim, sched, d, log, total: int | None) -> dict:
+    """``load_resume_state`` of a layout-1 checkpoint (one ``trainer_state.pt``): the full optimizer
+    state on every rank; the weights are those the model was built from."""
+    if not os.path.isfile(os.path.join(path, STATE_FILE)):
+        raise FileNotFoundError(f"{path} has no resume state: neither {INFO_FILE} nor {STATE_FILE} "
+                                "(a model directory, not a training checkpoint)")
+    fn = os.path.join(path, STATE_FILE)
+    state = load_trainer_state(path)
+    if total is not None:
+        if int(state["step"]) > total:
+            raise ValueError(f"--resume {path}: refused: {fn} says step {state['step']}, past this run's {total} "
+                             "steps: it is not a checkpoint of this run")
+        _check_sched_step(path, int(state["step"]), state["scheduler"], fn, fn)
+        _check_optim_step(path, int(state["step"]), state["optimizer"], fn, fn)
+    log(f"resuming {path}: a checkpoint of the old layout (one {STATE_FILE}: the full optimizer state is "
+        "loaded on every rank); this run's next checkpoints use the sharded layout")
+    dd.load_optim_state_dict(model, optim, state["optimizer"], d)
+    sched.load_state_dict(state["scheduler"])
+    set_rng_state(state["rng"])
+    return {"step": int(state["step"]), "data_fingerprint": state.get("data_fingerprint"),
+            "world_size": state.get("world_size"), "layout": 1}
 
 
 def load_resume_state(path: str | os.PathLike, *, model: torch.nn.Module, optim: torch.optim.Optimizer, sched, d,
@@ -627,30 +585,10 @@ def load_resume_state(path: str | os.PathLike, *, model: torch.nn.Module, optim:
     agree with the state it describes before anything is restored (``_check_info``), its step with
     the LR schedule's and AdamW's step counts, and the step must not be past ``total``; otherwise a
     ValueError names the field, the file and both values. None restores the state as recorded."""
-    from distill.training import distributed as dd
-    from distill.training import safe_dcp
-
     path = os.fspath(path)
     info = read_checkpoint_info(path)
     if info is None:
-        if not os.path.isfile(os.path.join(path, STATE_FILE)):
-            raise FileNotFoundError(f"{path} has no resume state: neither {INFO_FILE} nor {STATE_FILE} "
-                                    "(a model directory, not a training checkpoint)")
-        fn = os.path.join(path, STATE_FILE)
-        state = load_trainer_state(path)
-        if total is not None:
-            if int(state["step"]) > total:
-                raise ValueError(f"--resume {path}: refused: {fn} says step {state['step']}, past this run's {total} "
-                                 "steps: it is not a checkpoint of this run")
-            _check_sched_step(path, int(state["step"]), state["scheduler"], fn, fn)
-            _check_optim_step(path, int(state["step"]), state["optimizer"], fn, fn)
-        log(f"resuming {path}: a checkpoint of the old layout (one {STATE_FILE}: the full optimizer state is "
-            "loaded on every rank); this run's next checkpoints use the sharded layout")
-        dd.load_optim_state_dict(model, optim, state["optimizer"], d)
-        sched.load_state_dict(state["scheduler"])
-        set_rng_state(state["rng"])
-        return {"step": int(state["step"]), "data_fingerprint": state.get("data_fingerprint"),
-                "world_size": state.get("world_size"), "layout": 1}
+        return _load_layout1(path, model=model, optim=optim, sched=sched, d=d, log=log, total=total)
     folder = os.path.join(path, RESUME_DIR)
     dcp_dir = os.path.join(folder, _DCP_DIR)
     sched_fn = os.path.join(folder, _SCHEDULER_FILE)

@@ -18,22 +18,24 @@ batch (TRL's micro-batch on one device), so the coins do not depend on the numbe
 """
 from __future__ import annotations
 
+import ast
 import dataclasses
+import inspect
 import json
 import math
+import textwrap
 import types
 import typing
 from dataclasses import dataclass, field
 from typing import Any, Literal, Optional
 
+from distill.training import methods
+
 __all__ = [
     "ModelConfig", "DataConfig", "TrainConfig", "GKDConfig", "RLConfig", "SamplingConfig",
-    "CheckpointConfig", "LogConfig", "DistConfig", "RunConfig", "METHODS",
+    "CheckpointConfig", "LogConfig", "DistConfig", "RunConfig",
     "apply_overrides", "to_dict", "from_dict", "format_config", "config_diff", "field_docs", "describe",
 ]
-
-METHODS = ("sft", "gkd", "rl")  # the keys of distill.training.methods.METHODS (tests/test_config.py checks it)
-
 
 def _check_choice(section: str, name: str, value: Any, choices: tuple) -> None:
     if value not in choices:
@@ -66,7 +68,7 @@ class ModelConfig:
     student: str = "tiny-student"
     """The model trained: a model preset name (a fresh model) or an HF model directory."""
     teacher: Optional[str] = None
-    """gkd / rl: the teacher's HF model directory (its tokenizer and chat template are the run's)."""
+    """A method with a teacher: the teacher's HF model directory (its tokenizer and chat template are the run's)."""
     precision: Literal["auto", "bf16", "fp32"] = "auto"
     """auto: bf16 mixed precision with fp32 master weights on CUDA, fp32 on the CPU."""
     device: Literal["auto", "cpu", "cuda"] = "auto"
@@ -78,7 +80,7 @@ class ModelConfig:
     init_seed: int = 0
     """Seed of a preset model's random initialisation."""
     adopt_teacher_template: bool = False
-    """gkd / rl: a student directory whose chat template differs from the teacher's renders with the
+    """With a teacher: a student directory whose chat template differs from the teacher's renders with the
     teacher's (logged) instead of failing; the paper copies the teacher's template to the student."""
 
     def __post_init__(self) -> None:
@@ -144,11 +146,12 @@ class TrainConfig:
     """global: token mean over the step; sequence: mean of each sequence's token mean (the paper's
     equations); legacy: TRL's per-micro-batch token mean (docs/method.md, "Normalisation")."""
     completion_only_loss: bool = True
-    """sft only (TRL's name): False also trains on the prompt's tokens (a language-model warm-up)."""
+    """Methods with ``prompt_loss`` only (sft; TRL's name): False also trains on the prompt's tokens (a
+    language-model warm-up)."""
     chunk_size: int = 1024
     """Rows per chunk of the fused losses."""
     overlap_teacher_prompts: bool = False
-    """gkd/rl on the CPU: the teacher's forward over the step's prompts runs in a second thread during the
+    """With a teacher, on the CPU: the teacher's forward over the step's prompts runs in a second thread during the
     rollout, and afterwards only the completions go through it (distill/training/teacher_prompts.py). The teacher's
     floats change by reduction order (~1e-6), hence off by default; needs an unsharded teacher."""
 
@@ -295,7 +298,7 @@ class RunConfig:
     """One training run: the method, its seed and output folder, and one section per component."""
 
     method: str = "sft"
-    """One of the methods of distill/training/methods.py: sft, gkd, rl."""
+    """A name of the method table (distill/training/methods.py; ``train.py --help`` lists them)."""
     seed: int = 42
     """Seeds the data order, the coins and every rollout (with the step and the example)."""
     out: str = ""
@@ -311,29 +314,25 @@ class RunConfig:
     dist: DistConfig = field(default_factory=DistConfig)
 
     def __post_init__(self) -> None:
-        _check_choice("run", "method", self.method, METHODS)
+        _check_choice("run", "method", self.method, tuple(methods.METHODS))
 
     def validate_for_training(self) -> None:
         """Cross-field checks that only matter once a run starts."""
-        from distill.training.methods import method
-
+        m = methods.method(self.method)
         if not self.data.path:
             raise ValueError("data.path is empty: pass --data DIR")
         if not self.out:
             raise ValueError("out is empty: pass --out RUN")
-        if method(self.method).needs_teacher and not self.model.teacher:
+        if m.needs_teacher and not self.model.teacher:
             raise ValueError(f"method {self.method!r} needs a teacher: pass --teacher CKPT")
-        if not self.train.completion_only_loss and self.method != "sft":
-            raise ValueError(f"train.completion_only_loss=false is an sft option; method {self.method!r} "
+        if not self.train.completion_only_loss and not m.prompt_loss:
+            which = " / ".join(methods.names(lambda x: x.prompt_loss))
+            raise ValueError(f"train.completion_only_loss=false is an {which} option; method {self.method!r} "
                              "trains on its completions only")
 
 
 def field_docs(cls) -> dict[str, str]:
     """The one-line docstrings written under the fields of a config dataclass (read from its source)."""
-    import ast
-    import inspect
-    import textwrap
-
     body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0].body
     docs = {}
     for prev, node in zip(body, body[1:]):

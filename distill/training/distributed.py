@@ -1,33 +1,12 @@
 """Process group, FSDP2 sharding and the collectives the training loop needs.
 
-Contract:
-  * ``setup(device, timeout_minutes=60)`` -> ``Dist``: under torchrun (WORLD_SIZE > 1) initialises nccl
-    on CUDA, gloo on CPU, with ``timeout_minutes`` (``dist.timeout_minutes``) as the timeout of every
-    collective, the barriers around a checkpoint write included (rank 0 writes the consolidated
-    safetensors while the others wait); otherwise a single process with no process group.
-    ``Dist.is_main`` gates logging and writes.
-  * ``shard_model(model, param_dtype=None)``: FSDP2 ``fully_shard`` per decoder block, then the
-    root (the embedding, tied LM head and final norm form one unit), and ``hidden_states``
-    registered as an FSDP forward method so the loop can feed (hidden states, ``lm_head_weight``)
-    to a fused loss. ``param_dtype=torch.bfloat16``: bf16 compute with fp32 gradient reduction
-    (the fp32 master weights stay in the shards).
-  * ``gather_for_inference(model, copy)``: one all-gather per FSDP unit (``unshard``), copy the
-    full weights into a plain inference model, reshard. Rollouts then run locally with no
-    per-step collectives (docs/benchmarks.md D2).
-  * FSDP2's reduce-scatter AVERAGES over ranks; the loop multiplies its per-rank loss by the world
-    size so that sum-over-global-tokens / N_global is what the shards receive (exact for powers of 2).
-  * ``clip_grad_norm`` is the global norm over all shards (one all-reduce), with torch's formula
-    coef = min(1, max_norm / (norm + 1e-6)).
-  * ``resume_state_dict`` / ``load_resume_state_dict``: the model and optimizer state for
-    ``torch.distributed.checkpoint`` (DCP), FQN-keyed, each rank holding its own shards (DTensors
-    under FSDP2, plain tensors in one process); DCP reshards on load, so a resume state written on W
-    ranks loads on any other number.
-  * ``export_state_dict(model, d, dtype)``: the consolidated weights for the HF safetensors, one
-    parameter all-gathered at a time, converted to ``dtype`` and kept on rank 0's CPU only.
-  * ``model_state_dict`` / ``optim_state_dict`` / ``load_optim_state_dict``: full (unsharded,
-    FQN-keyed) states on CPU; what the old checkpoint layout (one ``trainer_state.pt``) holds.
-  * ``broadcast_object``, ``any_rank`` (a barrier that also tells every rank whether any failed):
-    trivial in one process.
+``setup`` -> ``Dist`` (a process group under torchrun, with ``dist.timeout_minutes``; a single
+process otherwise), ``shard_model`` (FSDP2 per decoder block, then the root; ``hidden_states`` an
+FSDP forward method), ``gather_for_inference`` (the rollouts' full-weight copy), ``clip_grad_norm``
+(the global norm), the DCP resume state (``resume_state_dict`` / ``load_resume_state_dict``, each
+rank its own shards), ``export_state_dict`` (the consolidated weights on rank 0), and
+``broadcast_object`` / ``any_rank``; all trivial in one process. The contract of each is in
+docs/training.md ("The process group and FSDP2").
 """
 from __future__ import annotations
 
@@ -38,6 +17,17 @@ from dataclasses import dataclass
 
 import torch
 import torch.distributed as dist
+from torch.distributed.checkpoint.state_dict import (
+    StateDictOptions,
+    get_model_state_dict,
+    get_optimizer_state_dict,
+    get_state_dict,
+    set_optimizer_state_dict,
+    set_state_dict,
+)
+from torch.distributed.device_mesh import init_device_mesh
+from torch.distributed.fsdp import FSDPModule, MixedPrecisionPolicy, fully_shard, register_fsdp_forward_method
+from torch.distributed.tensor import DTensor
 
 __all__ = ["Dist", "setup", "teardown", "shard_model", "fsdp_units", "set_grad_sync", "gather_for_inference",
            "all_reduce_sum", "clip_grad_norm", "model_state_dict", "optim_state_dict", "load_optim_state_dict",
@@ -91,8 +81,6 @@ def teardown() -> None:
 
 
 def fsdp_units(model: torch.nn.Module) -> list:
-    from torch.distributed.fsdp import FSDPModule
-
     return [m for m in model.modules() if isinstance(m, FSDPModule)]
 
 
@@ -101,10 +89,6 @@ def shard_model(model: torch.nn.Module, *, param_dtype: torch.dtype | None = Non
     """FSDP2 per decoder block + root; returns the (same, now sharded) model. ``device``: the
     run's device, whose type sets the mesh (FSDP's default mesh takes the accelerator's type, so
     a gloo/CPU run on a machine with a GPU would otherwise get a CUDA mesh); None: FSDP's default."""
-    import torch.distributed as dist
-    from torch.distributed.device_mesh import init_device_mesh
-    from torch.distributed.fsdp import MixedPrecisionPolicy, fully_shard, register_fsdp_forward_method
-
     mesh = None if device is None else init_device_mesh(torch.device(device).type, (dist.get_world_size(),))
     mp = MixedPrecisionPolicy(param_dtype=param_dtype, reduce_dtype=torch.float32 if param_dtype else None)
     for layer in model.layers:
@@ -167,21 +151,15 @@ def model_state_dict(model: torch.nn.Module, d: Dist) -> dict:
     ``cpu_offload`` keeps the full tensors on rank 0 only)."""
     if not d.enabled:
         return {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
-    from torch.distributed.checkpoint.state_dict import StateDictOptions, get_model_state_dict
-
     return get_model_state_dict(model, options=StateDictOptions(full_state_dict=True, cpu_offload=True))
 
 
 def optim_state_dict(model: torch.nn.Module, optim: torch.optim.Optimizer, d: Dist) -> dict:
     """Full, FQN-keyed optimizer state on CPU (identical layout for any world size)."""
-    from torch.distributed.checkpoint.state_dict import StateDictOptions, get_optimizer_state_dict
-
     return get_optimizer_state_dict(model, optim, options=StateDictOptions(full_state_dict=True, cpu_offload=True))
 
 
 def load_optim_state_dict(model: torch.nn.Module, optim: torch.optim.Optimizer, state: dict, d: Dist) -> None:
-    from torch.distributed.checkpoint.state_dict import StateDictOptions, set_optimizer_state_dict
-
     set_optimizer_state_dict(model, optim, optim_state_dict=state, options=StateDictOptions(full_state_dict=True))
 
 
@@ -189,16 +167,12 @@ def resume_state_dict(model: torch.nn.Module, optim: torch.optim.Optimizer) -> d
     """``{"model": ..., "optim": ...}`` for ``dcp.save`` / ``dcp.load``: FQN-keyed, each rank's own
     shards (no gather). Also what ``dcp.load`` fills in place: a fresh optimizer gets its state
     initialised first (torch's zero-gradient step at lr 0, which changes no parameter)."""
-    from torch.distributed.checkpoint.state_dict import get_state_dict
-
     msd, osd = get_state_dict(model, optim)
     return {"model": msd, "optim": osd}
 
 
 def load_resume_state_dict(model: torch.nn.Module, optim: torch.optim.Optimizer, state: dict) -> None:
     """Put a ``resume_state_dict`` that ``dcp.load`` filled back into the model and the optimizer."""
-    from torch.distributed.checkpoint.state_dict import set_state_dict
-
     set_state_dict(model, optim, model_state_dict=state["model"], optim_state_dict=state["optim"])
 
 
@@ -208,8 +182,6 @@ def export_state_dict(model: torch.nn.Module, d: Dist, dtype: torch.dtype | None
     are); empty on the other ranks. Under FSDP one parameter is all-gathered at a time (a
     collective: every rank calls it), so neither the device nor rank 0's host holds the model in
     fp32 when ``dtype`` is narrower."""
-    from torch.distributed.tensor import DTensor
-
     out = {}
     for name, t in model.state_dict().items():
         if isinstance(t, DTensor):

@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 
 from distill.qwen3.config import Qwen3Config
+from distill.training import methods
 from distill.training.config import (
     CheckpointConfig,
     DataConfig,
@@ -66,16 +67,16 @@ def model_preset(name: str, vocab_size: int | None = None):
 
 # ---- run presets ------------------------------------------------------------------------------
 def tiny(method: str = "sft", student: str = "tiny-student", teacher: str | None = None) -> RunConfig:
-    """CPU preset: seconds per run. SFT trains at lr 3e-3 (a tiny model needs it), GKD/RL at 1e-3."""
-    rl = method == "rl"
+    """CPU preset: seconds per run, at the method's ``tiny_lr`` (SFT 3e-3, as a tiny model needs it;
+    GKD / RL 1e-3) and ``sampling_temperature`` (distill.training.methods)."""
+    m = methods.method(method)
     return RunConfig(
         method=method, seed=42,
         model=ModelConfig(student=student, teacher=teacher, precision="fp32"),
         data=DataConfig(max_prompt_tokens=2048, max_answer_tokens=256, tokenizer_vocab_size=1024),
-        train=TrainConfig(lr=3e-3 if method == "sft" else 1e-3, epochs=1, batch_size=4, micro_batch_size=2,
-                          warmup_steps=0, chunk_size=256),
+        train=TrainConfig(lr=m.tiny_lr, epochs=1, batch_size=4, micro_batch_size=2, warmup_steps=0, chunk_size=256),
         gkd=GKDConfig(), rl=RLConfig(),
-        sampling=SamplingConfig(temperature=0.7 if rl else 0.9, max_new_tokens=160, rollout_threads=1),
+        sampling=SamplingConfig(temperature=m.sampling_temperature, max_new_tokens=160, rollout_threads=1),
         checkpoint=CheckpointConfig(), log=LogConfig(),
     )
 
@@ -114,32 +115,34 @@ def paper_rl(student_path: str, teacher_path: str) -> RunConfig:
     )
 
 
+_PAPER_SETTINGS = {
+    "paper_teacher_sft": lambda student, teacher: paper_teacher_sft(student),
+    "paper_gkd": paper_gkd,
+    "paper_rl": paper_rl,
+}
+
+
 def _paper(method: str, student: str, teacher: str) -> RunConfig:
-    """The paper's setting of ``method``."""
-    by_method = {"sft": lambda: paper_teacher_sft(student), "gkd": lambda: paper_gkd(student, teacher),
-                 "rl": lambda: paper_rl(student, teacher)}
-    if method not in by_method:
-        raise ValueError(f"unknown method {method!r} (expected one of {list(by_method)})")
-    return by_method[method]()
+    """The paper's setting of ``method`` (its ``Method.paper`` run preset)."""
+    name = methods.method(method).paper
+    if name is None:
+        raise ValueError(f"method {method!r} has no paper setting (those of {methods.names(lambda m: m.paper)})")
+    return _PAPER_SETTINGS[name](student, teacher)
 
 
-def _only(method_of_preset: str, fn):
+def _only(preset: str):
+    """``--config preset``: the paper's setting of the one method whose ``Method.paper`` it is."""
     def build(method: str, student: str, teacher: str) -> RunConfig:
-        if method != method_of_preset:
-            raise ValueError(f"--config paper_{'teacher_sft' if method_of_preset == 'sft' else method_of_preset} is "
-                             f"for method {method_of_preset!r}, not {method!r}")
-        return fn(method, student, teacher)
+        owner = next((m for m in methods.METHODS.values() if m.paper == preset), None)
+        if owner is None or method != owner.name:
+            raise ValueError(f"--config {preset} is for method {owner.name if owner else None!r}, not {method!r}")
+        return _PAPER_SETTINGS[preset](student, teacher)
     return build
 
 
 # The registry of run presets: name -> (method, student, teacher) -> RunConfig.
-RUN_PRESETS = {
-    "tiny": lambda method, student, teacher: tiny(method),
-    "paper": _paper,
-    "paper_teacher_sft": _only("sft", _paper),
-    "paper_gkd": _only("gkd", _paper),
-    "paper_rl": _only("rl", _paper),
-}
+RUN_PRESETS = {"tiny": lambda method, student, teacher: tiny(method), "paper": _paper,
+               **{name: _only(name) for name in _PAPER_SETTINGS}}
 
 
 def build_preset(name: str, method: str, student: str | None = None, teacher: str | None = None) -> RunConfig:
@@ -147,8 +150,8 @@ def build_preset(name: str, method: str, student: str | None = None, teacher: st
     the model fields."""
     if name not in RUN_PRESETS:
         raise ValueError(f"unknown config preset {name!r} (known: {list(RUN_PRESETS)})")
-    if method not in ("sft", "gkd", "rl"):
-        raise ValueError(f"unknown method {method!r} (expected one of ['sft', 'gkd', 'rl'])")
+    if method not in methods.METHODS:
+        raise ValueError(f"unknown method {method!r} (expected one of {methods.names()})")
     cfg = RUN_PRESETS[name](method, student or "", teacher or "")
     model = cfg.model
     if student is not None:

@@ -11,9 +11,8 @@ Rules (``distill.training.trainer.train`` applies them on rank 0 before anything
      never landed is put back first. Nothing else is touched.
   3. On resume, ``metrics.jsonl`` keeps the lines up to the resumed step. A torn last line (a write
      cut short by a kill) is dropped with a warning; a malformed line before it is an error.
-  4. The training data's fingerprint (file, size, SHA-256, example count) is stored in each
-     checkpoint's ``checkpoint.json`` (``trainer_state.pt`` in the old layout); resuming on data that
-     changed is refused unless ``--allow-data-change``.
+  4. The training data's fingerprint (file, size, SHA-256, example count) is stored in each checkpoint;
+     resuming on data that changed is refused unless ``--allow-data-change``.
   5. One process owns a run directory: rank 0 takes ``RUN/.lock`` (``planning_eval.files.DirectoryLock``)
      before anything in it is removed or written and holds it for the run; a second run on the same
      ``--out`` is refused with "in use by pid N" (its leftovers-removal would otherwise delete the
@@ -31,6 +30,8 @@ import json
 import os
 import re
 import shutil
+
+from planning_eval.files import DirectoryLock
 
 __all__ = ["existing_run", "prepare_run_dir", "remove_stale_temporaries", "kept_metrics_lines",
            "data_fingerprint", "check_data_fingerprint", "check_out_dir", "lock_run_dir", "metrics_source"]
@@ -93,8 +94,6 @@ def metrics_source(out: str, checkpoint: str | None) -> str:
 def lock_run_dir(out: str):
     """Rule 5: ``out`` (created if missing) locked for this process until it ends or the lock is
     released; RuntimeError naming the holder's pid when another process has it."""
-    from planning_eval.files import DirectoryLock
-
     os.makedirs(out, exist_ok=True)
     return DirectoryLock(out, "the run directory")
 

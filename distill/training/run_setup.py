@@ -1,11 +1,13 @@
 """Run setup: resolve the tokenizer, the student and the teacher of a ``RunConfig``.
 
 Rules:
-  1. A teacher (gkd, rl) must be an HF model directory (config.json + safetensors) carrying its
-     tokenizer and chat template; its tokenizer is the run's, and so is its saved template, which
-     must be of the kind ``data.chat_template`` names. A student directory's template must equal
-     it, unless ``model.adopt_teacher_template`` (``distill.qwen3.chat`` rule 2).
-  1b. An SFT run renders with ``data.chat_template``, set on its tokenizer (``distill.qwen3.chat`` rule 1).
+  1. A teacher (of a method that ``needs_teacher``) must be an HF model directory (config.json +
+     safetensors) carrying its tokenizer and chat template; its tokenizer is the run's, and so is
+     its saved template, which must be of the kind ``data.chat_template`` names. A student
+     directory's template must equal it, unless ``model.adopt_teacher_template`` (``distill.qwen3.chat``
+     rule 2).
+  1b. A run without a teacher renders with ``data.chat_template``, set on its tokenizer
+      (``distill.qwen3.chat`` rule 1).
   2. The student is a model preset name (``distill.training.presets.MODEL_PRESETS``; vocabulary = the
      teacher's, or for SFT a BPE trained on the training data by ``distill.qwen3.tokenizer``) or a model
      directory with its own tokenizer, which must equal the teacher's.
@@ -22,9 +24,9 @@ import torch
 from distill.qwen3.chat import check_student_template, set_chat_template, template_kind
 from distill.qwen3.model import CausalLM
 from distill.qwen3.tokenizer import check_same_tokenizer, load_tokenizer, model_vocab_size, train_tokenizer
+from distill.training import methods
 from distill.training.config import RunConfig
 from distill.training.data import read_messages
-from distill.training.methods import method
 from distill.training.presets import MODEL_PRESETS, model_preset
 
 __all__ = ["is_model_dir", "is_model_preset", "resolve_tokenizer", "build_student", "load_teacher", "compute_dtype"]
@@ -50,7 +52,8 @@ def compute_dtype(cfg: RunConfig, device: torch.device) -> torch.dtype:
 
 def _check_teacher_path(path: str | None) -> str:
     if not path:
-        raise ValueError("model.teacher is empty: gkd and rl need --teacher CKPT (an HF model directory)")
+        raise ValueError(f"model.teacher is empty: {' and '.join(methods.names(lambda m: m.needs_teacher))} need "
+                         "--teacher CKPT (an HF model directory)")
     if not is_model_dir(path):
         raise ValueError(f"teacher path {path!r} is not a model directory (no config.json); pass a checkpoint "
                          "such as RUN/epoch_<k> written by an SFT run")
@@ -63,7 +66,7 @@ def resolve_tokenizer(cfg: RunConfig, student_source: str, log=print):
     if student_is_dir and not is_model_dir(student_source):
         raise ValueError(f"model {student_source!r} is neither a model preset {list(MODEL_PRESETS)} nor a model "
                          "directory with a config.json")
-    if method(cfg.method).needs_teacher:
+    if methods.method(cfg.method).needs_teacher:
         teacher_dir = _check_teacher_path(cfg.model.teacher)
         tok = load_tokenizer(teacher_dir)
         kind = template_kind(tok)

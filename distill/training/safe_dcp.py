@@ -34,6 +34,7 @@ import re
 import torch
 import torch.distributed.checkpoint as dcp
 from torch.distributed.checkpoint import metadata as _md
+from torch.distributed.checkpoint._traverse import set_element
 from torch.distributed.checkpoint.api import CheckpointException
 from torch.distributed.checkpoint.default_planner import DefaultLoadPlanner
 from torch.distributed.checkpoint.filesystem import FileSystemReader, _StorageInfo
@@ -222,8 +223,6 @@ class SafeLoadPlanner(DefaultLoadPlanner):
             raise ResumeStateRefused(f"refused: the entry {fqn!r}: {what}, which is not part of a resume state") \
                 from None
         if self.flatten_state_dict:
-            from torch.distributed.checkpoint._traverse import set_element
-
             set_element(self.original_state_dict, self.mappings[fqn], obj)
         else:
             self.state_dict[fqn] = obj

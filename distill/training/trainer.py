@@ -1,41 +1,13 @@
-"""The training loop of every method in ``distill.training.methods`` (sft, gkd, rl), one function per phase.
+"""The training loop of every method of the table in ``distill.training.methods``, one function per phase.
 
-``train(cfg)`` builds a ``Run`` (``setup``) and then, per optimizer step (the math and semantics:
-docs/method.md):
-  1. ``plan``: the global batch, its on-policy rows (the method's rule: never / mixed / always) and
-     this rank's micro-batches; every row's rollout seed = f(seed, step, example) (distill.training.batcher).
-  2. ``rollout``: gather the student's full weights once into an inference copy (FSDP: one
-     all-gather per unit; a bf16 copy under mixed precision; the student itself on fp32 CPU), then
-     sample each on-policy row from its prompt in inference mode with the explicit sampling config.
-     ``gkd.seq_kd`` samples the teacher for the off-policy rows. On CUDA the decode step replays
-     CUDA graphs (``sampling.cuda_graph``, None = on for CUDA) kept across steps in each model's
-     ``rollout.GraphPool``: valid because new weights are copied INTO the same parameters.
-  3. ``micro_batches``: each row is its prompt followed by its completion (sampled, or the dataset's
-     answer), right-padded; ``normalisation`` counts the supervised tokens and the sequences of the
-     whole step (all micro-batches and ranks) and picks the loss's denominator (``train.loss_norm``).
-  4. ``loss_and_backward``, per micro-batch: teacher scoring (frozen, eval, no grad, the same ids),
-     student forward, the method's fused loss on (hidden states, LM-head weight) with row i
-     predicting token i+1, backward with gradient sync only on the last micro-batch. With
-     ``train.overlap_teacher_prompts`` (CPU, off by default) the teacher's forward over the prompts
-     ran in a second thread during step 2 (``start_teacher_prompts``, distill/training/teacher_prompts.py),
-     and here it scores only the completions.
-  5. ``optimizer_step``: the step's loss and the global gradient norm must be finite (else
-     ``NonFiniteError``, before anything is applied), then clipping, AdamW and the linear schedule.
-  6. ``log_step`` (rank 0): a line per step, ``RUN/metrics.jsonl``, a tqdm bar; ``save_checkpoints``
-     (every rank: its own shards of the resume state through torch.distributed.checkpoint, rank 0
-     the HF model directory): checkpoints per epoch and every ``checkpoint.every_steps``.
-
-Deliberate deviations:
-  1. The default normalisation is the global token count (results do not depend on how the batch
-     is split or on the world size; ``sequence`` shares that property); ``train.loss_norm=legacy``
-     restores TRL's per-micro-batch mean divided by the accumulation steps.
-  2. FSDP2 averages gradients over ranks, so each rank's loss is multiplied by the world size.
-  3. With ``sampling.per_example_seed`` (default) a rank's on-policy rows are sampled in one batched
-     ``rollout.generate`` call with one seed per row: each row's tokens are those of the row
-     sampled alone, independent of the world size and micro-batching. Off, one seed per (step,
-     rank) call: faster on GPU, not rank-invariant.
-  4. Training batches are right-padded (``distill.training.data.collate``): every row a valid prefix, so the
-     model runs unmasked causal attention, ~7x faster on CPU than an explicit padding mask.
+``train(cfg)`` builds a ``Run`` (``setup``: run directory, tokenizer, models, data, optimizer, the
+resumed state), then runs each optimizer step as ``train_step``: plan the batch (its on-policy rows
+by the method's rule) -> ``rollout_phase`` -> ``micro_batches`` and ``normalisation`` ->
+``loss_and_backward`` (teacher scoring, student forward, the method's fused loss, backward) ->
+``optimizer_step`` (finite loss and gradient norm, else ``NonFiniteError`` before anything is
+applied) -> ``log_step`` and ``save_checkpoints``. Results do not depend on the world size or the
+micro-batching (the global token normalisation, per-row rollout seeds). The phases and the
+deliberate deviations from TRL are in docs/training.md; the losses in docs/method.md.
 """
 from __future__ import annotations
 
@@ -51,6 +23,7 @@ import torch
 
 import losses
 import rollout
+from distill.qwen3.config import Qwen3Config
 from distill.qwen3.model import CausalLM
 from distill.qwen3.tokenizer import eos_token_ids, load_tokenizer, pad_token_id, save_tokenizer
 from distill.training import distributed as dd
@@ -58,10 +31,12 @@ from distill.training import teacher_prompts
 from distill.training.batcher import Batcher, Row, derive_seed
 from distill.training.checkpoint import (
     atomic_write_text,
+    checkpoint_defect,
     export_dtype,
     latest_checkpoint,
     load_resume_state,
     load_run_config,
+    read_checkpoint_info,
     read_generation_config,
     resumable,
     save_training_checkpoint,
@@ -70,6 +45,7 @@ from distill.training.checkpoint import (
 from distill.training.config import RunConfig, config_diff, format_config
 from distill.training.data import Example, collate, load_examples
 from distill.training.methods import LossInputs, Method, method
+from distill.training.presets import model_preset
 from distill.training.run_dir import (
     check_data_fingerprint,
     check_out_dir,
@@ -200,8 +176,6 @@ def _resume_checkpoint(cfg: RunConfig, resume: str | None) -> str | None:
     resume state is damaged is an error naming the damage), else the newest intact checkpoint of
     the run directory ``resume``; rank 0 logs each newer one passed over and why (distill.training.checkpoint:
     ``latest_checkpoint``, ``checkpoint_defect``)."""
-    from distill.training.checkpoint import checkpoint_defect, read_checkpoint_info
-
     if not resume:
         return None
     if not os.path.isdir(resume):
@@ -231,9 +205,6 @@ def _resume_checkpoint(cfg: RunConfig, resume: str | None) -> str | None:
 
 def _max_positions(source: str) -> tuple[int, str]:
     """(max_position_embeddings, where it was read) of a model preset or an HF model directory."""
-    from distill.qwen3.config import Qwen3Config
-    from distill.training.presets import model_preset
-
     if is_model_preset(source):
         return model_preset(source).max_position_embeddings, f"model preset {source!r}"
     return Qwen3Config.from_json(source).max_position_embeddings, os.path.join(source, "config.json")
@@ -246,7 +217,7 @@ def check_context_length(cfg: RunConfig, student_source: str, m: Method) -> None
     completion of up to ``sampling.max_new_tokens``; the teacher scores the same rows."""
     longest = cfg.data.max_answer_tokens
     parts = f"data.max_prompt_tokens={cfg.data.max_prompt_tokens} + data.max_answer_tokens={longest}"
-    if m.on_policy != "never" and cfg.sampling.max_new_tokens > longest:
+    if m.samples and cfg.sampling.max_new_tokens > longest:
         longest = cfg.sampling.max_new_tokens
         parts = f"data.max_prompt_tokens={cfg.data.max_prompt_tokens} + sampling.max_new_tokens={longest}"
     need = cfg.data.max_prompt_tokens + longest
@@ -336,10 +307,9 @@ def _setup_locked(cfg: RunConfig, d: dd.Dist, m: Method, dtype: torch.dtype, ckp
         student = student.to(d.device)
     # The student's inference copy (FSDP: gathered weights; bf16: a bf16 copy) exists only when the
     # method samples; the teacher's only when it samples under teacher_fsdp (gkd.seq_kd).
-    samples = m.on_policy != "never"
-    infer = (_inference_copy(student, d.device, dtype) if samples and (d.enabled or dtype != torch.float32)
+    infer = (_inference_copy(student, d.device, dtype) if m.samples and (d.enabled or dtype != torch.float32)
              else None)
-    teacher_infer = (_inference_copy(teacher, d.device, dtype) if teacher is not None and cfg.gkd.seq_kd
+    teacher_infer = (_inference_copy(teacher, d.device, dtype) if teacher is not None and m.teacher_samples(cfg)
                      and cfg.model.teacher_fsdp and d.enabled else teacher)
 
     train_file = os.path.join(cfg.data.path, cfg.data.train_file)
@@ -391,7 +361,7 @@ def rollout_phase(run: Run, step: int, mbs: list[list[Row]]) -> dict[int, tuple[
     """Sample the on-policy rows (and, with ``gkd.seq_kd``, the teacher's answers of the others):
     row position -> (completion ids, the sampler's log-probs)."""
     cfg, d, samp = run.cfg, run.d, run.cfg.sampling
-    seq_kd = cfg.method == "gkd" and cfg.gkd.seq_kd
+    seq_kd = run.method.teacher_samples(cfg)
     on_rows = [r for mb in mbs for r in mb if r.on_policy]
     kd_rows = [r for mb in mbs for r in mb if not r.on_policy] if seq_kd else []
     all_flags = run.batcher.on_policy(step)  # every rank joins the weight gather when ANY rank samples
@@ -628,7 +598,7 @@ def train(cfg: RunConfig, *, resume: str | None = None, overwrite: bool = False,
 
 
 def _train_loop(run: Run) -> list[dict]:
-    from tqdm import tqdm
+    from tqdm import tqdm  # optional heavy import, only when a run trains
 
     cfg = run.cfg
     bar = tqdm(total=run.total, initial=run.start, disable=not (run.d.is_main and cfg.log.tqdm), desc=cfg.method,
