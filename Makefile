@@ -3,7 +3,7 @@ PYTHON ?= python
 # The CPU build of torch lies on the local disk; a bare `pip install torch` would pull a CUDA build.
 TORCH_SPEC ?= torch==2.13.0
 # Two OpenMP threads that sleep when idle: with OpenMP's default spin-wait a step shares the cores badly with
-# any other process (a 0.7 s GKD step took 13 s; BENCHMARKS.md, "Threads").
+# any other process (a 0.76 s GKD step took 11.9 s beside two busy processes; BENCHMARKS.md, "Threads").
 OMP_ENV ?= OMP_NUM_THREADS=2 OMP_WAIT_POLICY=PASSIVE
 
 .PHONY: install test lint mini smoke bench gpu-check gpu-wheels

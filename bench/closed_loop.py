@@ -1,4 +1,4 @@
-"""Closed-loop benchmark (issue 13, "Performance"): episodes per second of ``planning_eval.closed_loop``
+"""Closed-loop benchmark: episodes per second of ``planning_eval.closed_loop``
 for a tiny checkpoint and for the baselines, and the share of the time spent in the simulator.
 
     python bench/closed_loop.py                                   # CPU: 16 episodes of 8 s, re-plan every 1 s

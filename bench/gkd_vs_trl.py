@@ -2,7 +2,7 @@
 
     OMP_WAIT_POLICY=PASSIVE python bench/gkd_vs_trl.py [--steps 5] [--rounds 2] [--threads 2] [--overlap]
 
-The setting of issue 16: the same tiny teacher and student directories (random ``tiny-teacher`` /
+T1's setting: the same tiny teacher and student directories (random ``tiny-teacher`` /
 ``tiny-student`` at the synthetic data's tokenizer, saved once with ``distill.training.checkpoint.save_checkpoint``),
 64 synthetic examples, lambda 1 (every micro-batch on-policy), beta 0.5, temperature 0.9, 128 new
 tokens, global batch 4 = 2 x 2 micro-batches, fp32, ``--threads`` threads. Each run is a fresh

@@ -1,4 +1,4 @@
-"""SD: speculative decoding (``rollout.speculative_generate``) against the target decoding alone.
+"""SP: speculative decoding (``rollout.speculative_generate``) against the target decoding alone.
 
 For each draft and each k: greedy answers of the target alone (``rollout.generate``) and with the
 draft proposing k tokens per target forward, on the same prompts and batches; the answers must be
@@ -142,7 +142,7 @@ def main():
                        batch_size=args.batch_size, eos=eos_token_ids(tok), pad=pad_token_id(tok),
                        repeats=args.repeats)
     c = paper_cost_ratio()
-    print(f"SD: speculative vs plain greedy decoding ({setting}; {len(prompts)} prompts, batch {args.batch_size}, "
+    print(f"SP: speculative vs plain greedy decoding ({setting}; {len(prompts)} prompts, batch {args.batch_size}, "
           f"{args.max_new_tokens} new tokens, {torch.get_num_threads()} threads)")
     print(f"{'draft':<22} {'k':>2}  identical  acceptance  tokens/pass  plain s  spec s  wall ratio  "
           f"paper-scale speed-up (c = {c:.3f})")

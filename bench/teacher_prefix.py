@@ -2,7 +2,7 @@
 
     OMP_NUM_THREADS=2 OMP_WAIT_POLICY=PASSIVE python bench/teacher_prefix.py [--rounds 5]
 
-Issue 16's lever "the teacher's scoring can reuse a prefix cache": every GPT-Driver prompt starts
+A lever on the GKD step, "the teacher's scoring can reuse a prefix cache": every GPT-Driver prompt starts
 with the same system message, so the teacher could run it once per micro-batch and score the rest
 of each row against its K/V. For each teacher shape and micro-batch size below: random weights, B
 rows of a GPT-Driver-length prompt (250 shared tokens + 250-450 of each row's own, as S7) and 128

@@ -633,7 +633,7 @@ def test_cuda_graph_pool_greedy_and_seeded_equal_eager_with_one_capture(dtype, m
         assert generate(model, prompts, cuda_graph=True, **kw).completions == graph_s.completions
 
 
-# ---- the shared prompt prefix, the fused CPU path, the noise blocks (issue 16) --------------------
+# ---- the shared prompt prefix, the fused CPU path, the noise blocks -------------------------------
 def prefixed_prompts(n=6, prefix_len=40, lo=1, hi=30, seed=20, vocab=VOCAB):
     """``n`` prompts = one common prefix + ragged suffixes (one of a single token)."""
     g = torch.Generator().manual_seed(seed)
