@@ -28,7 +28,7 @@ def _generate(args):
 
     return evaluate_main(checkpoint=args.checkpoint, data=args.data, split=args.split, out=args.out,
                          max_new_tokens=args.max_new_tokens, batch_size=args.batch_size, limit=args.limit,
-                         device=args.device, cuda_graph=args.cuda_graph)
+                         device=args.device, cuda_graph=args.cuda_graph, draft=args.draft, draft_k=args.draft_k)
 
 
 def _score(args):
@@ -46,7 +46,8 @@ def _closed_loop(args):
 
     result = closed_loop(out=args.out, checkpoint=args.checkpoint, baseline=args.baseline, episodes=args.episodes,
                          seed=args.seed, duration=args.duration, replan_every=args.replan_every,
-                         max_new_tokens=args.max_new_tokens, batch_size=args.batch_size, device=args.device)
+                         max_new_tokens=args.max_new_tokens, batch_size=args.batch_size, device=args.device,
+                         draft=args.draft, draft_k=args.draft_k)
     agg = result["aggregate"]
     keys = ("collision_rate", "progress", "final_displacement_m", "max_lateral_deviation_m", "comfortable_rate",
             "parse_failure_rate")
@@ -101,6 +102,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--device", default=None, help="cuda / cpu (default: cuda when available)")
     g.add_argument("--cuda-graph", action=argparse.BooleanOptionalAction, default=None,
                    help="replay the decode step as CUDA graphs (default: on when the device is CUDA)")
+    g.add_argument("--draft", default=None, metavar="CKPT",
+                   help="a checkpoint of the same tokenizer that drafts tokens for --checkpoint to check "
+                        "(speculative decoding: the same answers, with the acceptance figures)")
+    g.add_argument("--draft-k", type=int, default=4, help="draft tokens per target forward (with --draft)")
     g.set_defaults(handler="generate")
 
     f = sub.add_parser("figure", help="qualitative plot of one frame: GT vs each model")
@@ -126,6 +131,9 @@ def build_parser() -> argparse.ArgumentParser:
     cl.add_argument("--max-new-tokens", type=int, default=512)
     cl.add_argument("--batch-size", type=int, default=16)
     cl.add_argument("--device", default=None, help="cuda / cpu (default: cuda when available)")
+    cl.add_argument("--draft", default=None, metavar="CKPT",
+                    help="with --checkpoint: a checkpoint of the same tokenizer drafting for it (the same plans)")
+    cl.add_argument("--draft-k", type=int, default=4, help="draft tokens per target forward (with --draft)")
     cl.add_argument("--out", required=True, help="folder for closed_loop.json and closed_loop.png")
     cl.set_defaults(handler="closed_loop")
     return p

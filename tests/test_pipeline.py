@@ -519,3 +519,43 @@ def test_eval_generate_and_score_cli_on_a_trained_checkpoint(smoke_run, tmp_path
     scored = eval_script.main(["score", "--baseline", "constant_velocity", "--data", str(data),
                                "--out", str(tmp_path / "cv.json")])
     assert scored["format_errors"] == 0 and "| constant_velocity |" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_eval_generate_with_a_draft_writes_the_teachers_answers(smoke_run, tmp_path, capsys):
+    """``eval.py generate --draft``: a student drafting for its teacher (speculative decoding) gives
+    the teacher's greedy answers byte for byte, and the acceptance figures; a draft of another
+    tokenizer is refused before anything is generated; the closed loop takes a draft the same way."""
+    import eval as eval_script
+    from distill.qwen3.model import CausalLM
+    from distill.qwen3.tokenizer import train_tokenizer
+    from distill.training.checkpoint import save_checkpoint
+
+    out, _, _ = smoke_run
+    teacher, student, data = out / "teacher" / "t0" / "epoch_2", out / "gkd" / "s0" / "epoch_2", out / "data"
+    common = ["--checkpoint", str(teacher), "--data", str(data), "--split", "val", "--max-new-tokens", "40",
+              "--batch-size", "3", "--limit", "5"]
+    eval_script.main(["generate", *common, "--out", str(tmp_path / "alone")])
+    for name, draft, k in (("student", student, "3"), ("itself", teacher, "5")):
+        metrics = eval_script.main(["generate", *common, "--out", str(tmp_path / name), "--draft", str(draft),
+                                    "--draft-k", k])
+        assert (tmp_path / name / "answers.jsonl").read_bytes() == (tmp_path / "alone" / "answers.jsonl").read_bytes()
+        d = metrics["draft"]
+        assert d["k"] == int(k) and d["checkpoint"] == str(draft) and d["proposed"] > 0
+        assert d["acceptance_rate"] == d["accepted"] / d["proposed"] and d["tokens_per_pass"] >= 1.0
+    assert metrics["draft"]["acceptance_rate"] == 1.0  # the teacher as its own draft
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["draft"]["k"] == 5
+
+    other = tmp_path / "other_vocab"
+    tok = train_tokenizer(["a b c d e f g h 0 1 2 3 4 5 6 7 8 9"] * 4, 300)
+    save_checkpoint(other, model_state=CausalLM(CausalLM.from_pretrained(student).config, seed=0).state_dict(),
+                    model_config=CausalLM.from_pretrained(student).config, tokenizer=tok, run_config=None)
+    with pytest.raises(ValueError, match=r"--draft .*other_vocab: its tokenizer or vocabulary .* a draft must share"):
+        eval_script.main(["generate", *common, "--out", str(tmp_path / "refused"), "--draft", str(other)])
+    assert not (tmp_path / "refused" / "answers.jsonl").exists()
+
+    loop = ["closed-loop", "--checkpoint", str(teacher), "--episodes", "2", "--duration", "2", "--max-new-tokens",
+            "40"]
+    alone = eval_script.main([*loop, "--out", str(tmp_path / "cl")])
+    drafted = eval_script.main([*loop, "--out", str(tmp_path / "cl_draft"), "--draft", str(student), "--draft-k", "3"])
+    assert drafted["aggregate"] == alone["aggregate"] and drafted["draft"]["proposed"] > 0

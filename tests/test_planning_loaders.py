@@ -170,4 +170,5 @@ def test_generate_delegates_to_distill(monkeypatch):
     monkeypatch.setitem(sys.modules, "distill.evaluation.evaluate", fake)
     eval_script.main(["generate", "--checkpoint", "ck", "--data", "d", "--out", "o", "--limit", "3"])
     assert seen["options"] == {"checkpoint": "ck", "data": "d", "split": "val", "out": "o", "max_new_tokens": 512,
-                               "batch_size": 16, "limit": 3, "device": None, "cuda_graph": None}
+                               "batch_size": 16, "limit": 3, "device": None, "cuda_graph": None, "draft": None,
+                               "draft_k": 4}

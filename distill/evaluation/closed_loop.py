@@ -20,7 +20,7 @@ from pathlib import Path
 
 import torch
 
-from distill.evaluation.evaluate import check_context_length, generate_answers
+from distill.evaluation.evaluate import check_context_length, draft_summary, generate_answers, load_draft
 from distill.qwen3.config import Qwen3Config
 from distill.qwen3.model import CausalLM
 from distill.qwen3.tokenizer import load_tokenizer
@@ -64,9 +64,11 @@ class ModelPlanner:
     """messages -> greedy answers of a checkpoint (a ``planning_eval.closed_loop`` planner)."""
 
     def __init__(self, checkpoint, *, max_new_tokens: int = 512, batch_size: int = 16, device: str | None = None,
-                 first_messages: list[list[dict]] | None = None):
+                 first_messages: list[list[dict]] | None = None, draft=None, draft_k: int = 4):
         """``first_messages``: the first tick's messages, checked against the model's positions before
-        the weights load (every tick's prompts are checked again before they are decoded)."""
+        the weights load (every tick's prompts are checked again before they are decoded). ``draft``:
+        a checkpoint of the same tokenizer proposing ``draft_k`` tokens per forward (speculative
+        decoding: the same answers; ``draft_stats`` sums its counts over the ticks)."""
         if max_new_tokens < 1 or batch_size < 1:
             raise ValueError(f"max_new_tokens and batch_size must be >= 1, got {max_new_tokens}, {batch_size}")
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
@@ -79,6 +81,9 @@ class ModelPlanner:
             check_context_length(lengths, max_new_tokens, Qwen3Config.from_json(checkpoint).max_position_embeddings,
                                  str(Path(checkpoint) / "config.json"),
                                  names=[f"episode {e}'s first prompt" for e in range(len(lengths))])
+        self.draft = None if draft is None else load_draft(draft, self.tokenizer, checkpoint, dtype=dtype,
+                                                           device=self.device)
+        self.draft_k, self.draft_stats = draft_k, {}
         self.model = CausalLM.from_pretrained(checkpoint, dtype=dtype, device=self.device).eval()
 
     def _prompts(self, messages: list[list[dict]]) -> list[str]:
@@ -89,7 +94,8 @@ class ModelPlanner:
         prompts = self._prompts(messages)
         with torch.inference_mode():
             return generate_answers(self.model, self.tokenizer, prompts, max_new_tokens=self.max_new_tokens,
-                                    batch_size=self.batch_size, progress=False)
+                                    batch_size=self.batch_size, progress=False, draft=self.draft,
+                                    draft_k=self.draft_k, draft_stats=self.draft_stats)
 
 
 def _check_planner(checkpoint, baseline) -> None:
@@ -100,9 +106,13 @@ def _check_planner(checkpoint, baseline) -> None:
 
 
 def drive(episodes: list, *, checkpoint=None, baseline=None, replan_every: float = 1.0, max_new_tokens: int = 512,
-          batch_size: int = 16, device=None) -> tuple[dict, sim.ClosedLoopRun]:
+          batch_size: int = 16, device=None, draft=None, draft_k: int = 4) -> tuple[dict, sim.ClosedLoopRun]:
     """One planner (``checkpoint`` or ``baseline``: a name of ``planning_eval.closed_loop.PLANNERS``)
-    closed loop on ``episodes``: the metrics of ``planning_eval.closed_loop.evaluate`` and the run."""
+    closed loop on ``episodes``: the metrics of ``planning_eval.closed_loop.evaluate`` and the run.
+    ``draft`` (with ``checkpoint``): speculative decoding, the same plans; the metrics then hold
+    ``"draft"`` (``distill.evaluation.evaluate.draft_summary``)."""
+    if draft is not None and checkpoint is None:
+        raise ValueError("a draft (--draft) drafts for a checkpoint, not for a baseline")
     _check_planner(checkpoint, baseline)
     if baseline is not None:
         planner = sim.PLANNERS[baseline]()
@@ -110,14 +120,17 @@ def drive(episodes: list, *, checkpoint=None, baseline=None, replan_every: float
         first = [sim.prompt_messages(sim.frame_record(ep, ep.ego_xy, ep.ego_yaw, ep.ego_speed, ep.i0)[0])
                  for ep in episodes]
         planner = ModelPlanner(checkpoint, max_new_tokens=max_new_tokens, batch_size=batch_size, device=device,
-                               first_messages=first)
+                               first_messages=first, draft=draft, draft_k=draft_k)
     run = sim.run_closed_loop(planner, episodes, replan_every=replan_every)
-    return sim.evaluate(run), run
+    metrics = sim.evaluate(run)
+    if draft is not None:
+        metrics["draft"] = draft_summary(draft, draft_k, planner.draft_stats)
+    return metrics, run
 
 
 def closed_loop(*, out, checkpoint=None, baseline=None, episodes: int = 32, seed: int = 0, duration: float = 8.0,
                 replan_every: float = 1.0, max_new_tokens: int = 512, batch_size: int = 16, device=None,
-                figure_episodes: int = 4) -> dict:
+                figure_episodes: int = 4, draft=None, draft_k: int = 4) -> dict:
     """Run one planner closed loop (``checkpoint`` or ``baseline``: a name of
     ``planning_eval.closed_loop.PLANNERS``, e.g. ``expert``) and write the JSON and the figure."""
     _check_planner(checkpoint, baseline)
@@ -127,7 +140,8 @@ def closed_loop(*, out, checkpoint=None, baseline=None, episodes: int = 32, seed
     check_episode_memory(episodes, duration)
     eps = generate_episodes(episodes, seed, duration=duration)
     result, run = drive(eps, checkpoint=checkpoint, baseline=baseline, replan_every=replan_every,
-                        max_new_tokens=max_new_tokens, batch_size=batch_size, device=device)
+                        max_new_tokens=max_new_tokens, batch_size=batch_size, device=device, draft=draft,
+                        draft_k=draft_k)
     result["planner"] = {"checkpoint": None if checkpoint is None else str(checkpoint), "baseline": baseline}
     result["episodes_source"] = {"generator": "planning_eval.synthetic.generate_episodes", "num": episodes,
                                  "seed": seed, "duration_s": duration}

@@ -10,7 +10,9 @@ pipeline calls ``evaluate_checkpoint``):
      rows of a batch need little padding; the sampler is batch invariant, so the answers do not
      depend on the batch size. ``cuda_graph`` (None: on for a CUDA model) replays the decode step
      as CUDA graphs, kept across the batches in the model's ``rollout.GraphPool`` (one graph per
-     batch size and cache bucket: sorted prompts visit each bucket once).
+     batch size and cache bucket: sorted prompts visit each bucket once). With ``draft``, a model
+     of the same tokenizer proposes tokens for the target to check (speculative decoding): the
+     same answers, and the acceptance figures in ``metrics.json``.
   3. Each answer is parsed by the strict parser (``planning_eval.parse_trajectory``); a frame that
      fails is a format error (counted, never dropped). The lenient parse is recorded beside it and
      scored separately (``metrics_lenient.json``; docs/data_format.md).
@@ -42,7 +44,7 @@ from planning_eval.files import writable_directory
 from planning_eval.loaders import write_json, write_jsonl, write_pickle
 from planning_eval.metrics import format_table, score
 
-__all__ = ["generate_answers", "evaluate_checkpoint", "main", "check_context_length"]
+__all__ = ["generate_answers", "evaluate_checkpoint", "main", "check_context_length", "load_draft", "draft_summary"]
 
 
 def check_context_length(prompt_lengths: list[int], max_new_tokens: int, max_positions: int, where: str,
@@ -62,9 +64,13 @@ def check_context_length(prompt_lengths: list[int], max_new_tokens: int, max_pos
 
 def generate_answers(model, tokenizer, prompts: list[str], *, max_new_tokens: int = 512,
                      batch_size: int = 16, progress: bool = True, desc: str = "generate",
-                     cuda_graph: bool | None = None) -> list[str]:
+                     cuda_graph: bool | None = None, draft=None, draft_k: int = 4,
+                     draft_stats: dict | None = None) -> list[str]:
     """Greedy answers (decoded, EOS stripped) for prompt texts, in the input order. ``cuda_graph``:
-    ``rollout.generate``'s, None = on when the model is on a CUDA device."""
+    ``rollout.generate``'s, None = on when the model is on a CUDA device. ``draft``: a model
+    sharing the tokenizer that proposes ``draft_k`` tokens per forward of ``model``
+    (``rollout.speculative_generate``: the same greedy answers); its counts (accepted, proposed,
+    target_passes, tokens) are added into ``draft_stats`` when given."""
     from tqdm.auto import tqdm  # optional heavy import, only when answers are generated
 
     ids = tokenizer(prompts, add_special_tokens=False)["input_ids"]
@@ -78,8 +84,17 @@ def generate_answers(model, tokenizer, prompts: list[str], *, max_new_tokens: in
     bar = tqdm(total=len(ids), desc=desc, disable=not progress, leave=False)
     for start in range(0, len(order), batch_size):
         rows = order[start:start + batch_size]
-        out = rollout.generate(model, [ids[i] for i in rows], max_new_tokens=max_new_tokens,
-                               temperature=0.0, eos_token_ids=eos, pad_token_id=pad, cuda_graph=cuda_graph)
+        batch = [ids[i] for i in rows]
+        if draft is None:
+            out = rollout.generate(model, batch, max_new_tokens=max_new_tokens, temperature=0.0,
+                                   eos_token_ids=eos, pad_token_id=pad, cuda_graph=cuda_graph)
+        else:
+            out = rollout.speculative_generate(model, draft, batch, k=draft_k, max_new_tokens=max_new_tokens,
+                                               eos_token_ids=eos, pad_token_id=pad)
+            if draft_stats is not None:
+                for key, value in (("accepted", out.accepted), ("proposed", out.proposed),
+                                   ("target_passes", out.target_passes), ("tokens", out.completion_lengths)):
+                    draft_stats[key] = draft_stats.get(key, 0) + int(value.sum())
         for i, completion in zip(rows, out.completions):
             if completion and completion[-1] in eos:
                 completion = completion[:-1]
@@ -89,15 +104,37 @@ def generate_answers(model, tokenizer, prompts: list[str], *, max_new_tokens: in
     return answers
 
 
+def load_draft(draft: str | os.PathLike, tokenizer, checkpoint, *, dtype, device) -> CausalLM:
+    """The draft checkpoint for ``checkpoint``'s model: refused unless its tokenizer has the same
+    vocabulary and its config the same ``vocab_size`` (a draft proposes the target's token ids)."""
+    mine, theirs = Qwen3Config.from_json(checkpoint), Qwen3Config.from_json(draft)
+    if theirs.vocab_size != mine.vocab_size or load_tokenizer(draft).get_vocab() != tokenizer.get_vocab():
+        raise ValueError(f"--draft {draft}: its tokenizer or vocabulary ({theirs.vocab_size} ids) is not that of "
+                         f"{checkpoint} ({mine.vocab_size} ids); a draft must share its target's tokenizer")
+    return CausalLM.from_pretrained(draft, dtype=dtype, device=device).eval()
+
+
+def draft_summary(draft, k: int, stats: dict) -> dict:
+    """What ``metrics.json`` records of a draft: the checkpoint, k, the counts, the acceptance rate
+    (accepted / proposed) and the tokens per target forward."""
+    return {"checkpoint": str(draft), "k": k, **stats,
+            "acceptance_rate": stats.get("accepted", 0) / max(1, stats.get("proposed", 0)),
+            "tokens_per_pass": stats.get("tokens", 0) / max(1, stats.get("target_passes", 0))}
+
+
 def evaluate_checkpoint(checkpoint: str | os.PathLike, data_dir: str | os.PathLike, split: str,
                         out_dir: str | os.PathLike, *, max_new_tokens: int = 512, batch_size: int = 16,
                         limit: int | None = None, device: str | None = None, progress: bool = True,
-                        cuda_graph: bool | None = None) -> dict:
+                        cuda_graph: bool | None = None, draft: str | os.PathLike | None = None,
+                        draft_k: int = 4) -> dict:
     """Generate, parse and score one checkpoint on ``DATA/<split>.json``; returns the metrics dict
     (with ``"checkpoint"``, ``"split"`` and ``"generate_seconds"`` added). ``cuda_graph``: None =
-    CUDA graphs on when ``device`` is CUDA (``generate_answers``)."""
+    CUDA graphs on when ``device`` is CUDA (``generate_answers``). ``draft``: a checkpoint that
+    drafts for this one (speculative decoding, the same answers); the metrics then hold
+    ``"draft"`` (``draft_summary``)."""
     data_dir = Path(data_dir)
-    for name, value in (("limit", limit), ("batch_size", batch_size), ("max_new_tokens", max_new_tokens)):
+    for name, value in (("limit", limit), ("batch_size", batch_size), ("max_new_tokens", max_new_tokens),
+                        ("draft_k", draft_k)):
         if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
             raise ValueError(f"{name} (--{name.replace('_', '-')}) must be an integer >= 1, got {value!r}")
     out_dir = writable_directory(out_dir, "--out")  # before any work: nothing computed is lost at the write
@@ -119,12 +156,13 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, data_dir: str | os.PathLi
     check_context_length(lengths, max_new_tokens, Qwen3Config.from_json(checkpoint).max_position_embeddings,
                          os.path.join(checkpoint, "config.json"),
                          names=[f"{messages}: frame {r['token']}" for r in records])  # before the model loads
+    drafter = None if draft is None else load_draft(draft, tokenizer, checkpoint, dtype=dtype, device=device)
     model = CausalLM.from_pretrained(checkpoint, dtype=dtype, device=device).eval()
 
-    t0 = time.perf_counter()
+    t0, stats = time.perf_counter(), {}
     answers = generate_answers(model, tokenizer, prompts, max_new_tokens=max_new_tokens,
                                batch_size=batch_size, progress=progress, desc=f"eval {Path(checkpoint).name}",
-                               cuda_graph=cuda_graph)
+                               cuda_graph=cuda_graph, draft=drafter, draft_k=draft_k, draft_stats=stats)
     seconds = time.perf_counter() - t0
 
     strict = {r["token"]: planning_eval.parse_trajectory(a) for r, a in zip(records, answers)}
@@ -134,6 +172,8 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, data_dir: str | os.PathLi
     metrics_lenient = score(lenient, gt, tokens=tokens)
     for m in (metrics, metrics_lenient):
         m.update(checkpoint=str(checkpoint), split=split, generate_seconds=seconds)
+        if draft is not None:
+            m["draft"] = draft_summary(draft, draft_k, stats)
     metrics_lenient["parser"] = "lenient"
 
     write_jsonl(out_dir / "answers.jsonl",
@@ -147,14 +187,23 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, data_dir: str | os.PathLi
 
 def main(*, checkpoint: str | os.PathLike, data: str | os.PathLike, out: str | os.PathLike, split: str = "val",
          max_new_tokens: int = 512, batch_size: int = 16, limit: int | None = None,
-         device: str | None = None, cuda_graph: bool | None = None) -> dict:
+         device: str | None = None, cuda_graph: bool | None = None, draft: str | os.PathLike | None = None,
+         draft_k: int = 4) -> dict:
     """``eval.py generate``: ``evaluate_checkpoint`` with ``eval.py``'s options as keyword
-    arguments (``cuda_graph``: None = on for CUDA), then the metrics table and one JSON line
-    (n_frames, format_errors, l2_per_step)."""
+    arguments (``cuda_graph``: None = on for CUDA; ``draft``, ``draft_k``: ``--draft``,
+    ``--draft-k``), then the metrics table and one JSON line (n_frames, format_errors,
+    l2_per_step, and the draft's figures with a draft)."""
     metrics = evaluate_checkpoint(checkpoint, data, split, out, max_new_tokens=max_new_tokens,
-                                  batch_size=batch_size, limit=limit, device=device, cuda_graph=cuda_graph)
+                                  batch_size=batch_size, limit=limit, device=device, cuda_graph=cuda_graph,
+                                  draft=draft, draft_k=draft_k)
     print(format_table({Path(checkpoint).name: metrics}))
-    print(json.dumps({k: metrics[k] for k in ("n_frames", "format_errors", "l2_per_step")}))
+    line = {k: metrics[k] for k in ("n_frames", "format_errors", "l2_per_step")}
+    if draft is not None:
+        d = metrics["draft"]
+        print(f"draft {draft}: k {draft_k}, acceptance {d['acceptance_rate']:.3f}, {d['tokens_per_pass']:.2f} tokens "
+              f"per target forward, {metrics['generate_seconds']:.1f} s")
+        line["draft"] = {k: d[k] for k in ("k", "acceptance_rate", "tokens_per_pass")}
+    print(json.dumps(line))
     return metrics
 
 
