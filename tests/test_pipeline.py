@@ -559,3 +559,23 @@ def test_eval_generate_with_a_draft_writes_the_teachers_answers(smoke_run, tmp_p
     alone = eval_script.main([*loop, "--out", str(tmp_path / "cl")])
     drafted = eval_script.main([*loop, "--out", str(tmp_path / "cl_draft"), "--draft", str(student), "--draft-k", "3"])
     assert drafted["aggregate"] == alone["aggregate"] and drafted["draft"]["proposed"] > 0
+
+
+@pytest.mark.slow
+def test_the_report_has_each_student_as_the_teachers_draft(smoke_run):
+    """The drafts stage: every student row of every seed drafts for the teacher with the teacher's
+    own answers, k chosen among the recipe's; the report's table and finding come from it."""
+    from distill.experiment.recipes import RECIPES, STUDENT_ROWS
+
+    out, report, _ = smoke_run
+    recipe = RECIPES["smoke"]
+    rows = report["drafts"]["rows"]
+    assert sorted((r["name"], r["seed"]) for r in rows) == sorted(
+        (name, s) for name in STUDENT_ROWS for s in recipe.student_seeds)
+    for r in rows:
+        assert r["answers_differing"] == 0 and r["k"] in recipe.draft_ks and set(r["val_seconds"]) == {"2", "3"}
+        assert r["prompts"] == recipe.draft_test_limit and 0.0 <= r["acceptance_rate"] <= 1.0
+        assert r["tokens_per_pass"] >= 1.0 and r["wall_ratio"] > 0
+    assert set(report["drafts"]["aggregate"]) == set(STUDENT_ROWS)
+    assert any(f["id"] == "drafts" for f in report["findings"])
+    assert "## Each student as the teacher's draft" in (out / "report.md").read_text()

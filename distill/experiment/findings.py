@@ -1,6 +1,6 @@
 """The findings a report states, computed from its numbers: the paper's three (ordering,
 closeness, dynamics), the teacher against constant velocity, every row that collapsed, the
-controls, the closed loop and the students' gradient norms.
+controls, the closed loop, the students as the teacher's drafts and their gradient norms.
 
 Contract: each finding is ``{"id", "holds", "text", ...its numbers}``; ``holds`` is True, False or
 None (a measurement with no verdict). ``findings`` takes the aggregate and rows of
@@ -251,16 +251,36 @@ def _closed_loop(closed: dict | None) -> list[dict]:
                      f"GKD seeds: {g['n_seeds']}){spread}."}]
 
 
+def _drafts(drafts: dict | None) -> list[dict]:
+    """Whether GKD's student drafts for its teacher better than the SFT student, by more than the seeds' spread."""
+    agg = (drafts or {}).get("aggregate", {})
+    if not all(n in agg for n in ("gkd", "sft_student")):
+        return []
+    g, sft = agg["gkd"]["acceptance_rate"], agg["sft_student"]["acceptance_rate"]
+    if g["mean"] is None or sft["mean"] is None:
+        return []
+    apart = _separated(g, sft)
+    better = g["mean"] > sft["mean"]
+    holds = bool(better and apart.startswith("separated")) if apart else None
+    parts = [f"{TITLES[n]} {pm(agg[n]['acceptance_rate'])} (tokens per teacher pass {pm(agg[n]['tokens_per_pass'], 2)})"
+             for n in ("gkd", "rl", "sft_student", "student_init") if n in agg]
+    return [{"id": "drafts", "holds": holds,
+             "text": "As the teacher's draft (greedy speculative decoding), acceptance rates: " + "; ".join(parts)
+                     + f". GKD's student drafts {'better' if better else 'no better'} than the SFT student"
+                     + (f", {apart}" if apart else "") + f" (GKD seeds: {agg['gkd']['n_seeds']})."}]
+
+
 def findings(agg: dict, rows: list[dict], sweeps: dict, closed: dict | None = None, controls: dict | None = None,
-             primary_teacher: dict | None = None) -> list[dict]:
+             primary_teacher: dict | None = None, drafts: dict | None = None) -> list[dict]:
     """The findings of a run (module docstring), in the report's order. ``primary_teacher``: the
-    metrics of the teacher of the students (default: the teacher row's mean)."""
+    metrics of the teacher of the students (default: the teacher row's mean); ``drafts``: the drafts
+    stage's rows and aggregate (``distill.experiment.rows.DRAFT_METRICS``)."""
     teacher_l2 = (primary_teacher or {}).get("stp3_l2_avg", _mean(agg, "teacher", "stp3_l2_avg"))
     out = _teacher_vs_constant_velocity(agg) + _ordering(agg) + _closeness(rows, teacher_l2) + _dynamics(sweeps)
     out += _collapses(rows, sweeps)
     if controls:
         out += _capacity(agg, controls, teacher_l2) + _lr_sweep(agg, controls)
-    return out + _closed_loop(closed)
+    return out + _closed_loop(closed) + _drafts(drafts)
 
 
 def grad_norm_finding(curves: dict) -> dict | None:

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 
-from distill.experiment import steps
+from distill.experiment import drafts, steps
 from distill.experiment.recipes import STUDENT_RUNS, Recipe, needs_teacher, split_name
 from distill.experiment.runner import Node
 
@@ -136,6 +136,15 @@ def _closed_loop_stages(c: Context) -> list[Node]:
     return nodes
 
 
+# ---- each student as the teacher's draft ---------------------------------------------------------
+def _draft_stages(c: Context) -> list[Node]:
+    rc = c.recipe
+    if not rc.draft_ks:
+        return []
+    return [Node(f"drafts.s{s}", (c.teacher_sweep,) + _scored_deps(s), lambda r, s=s: drafts.draft_rows(
+        rc, c.out, c.best(r, c.teacher_sweep), _student_checkpoints(c, s, r))) for s in rc.student_seeds]
+
+
 # ---- controls (first student seed) -------------------------------------------------------------
 def _sft_long(c: Context, s: int, r: dict) -> dict:
     """SFT for the teacher's budget: its examples, epochs and learning rate, from a random student."""
@@ -210,4 +219,4 @@ def stage_graph(recipe: Recipe, out: Path, log=print) -> list[Node]:
     """The recipe's stages in an order that respects their dependencies."""
     c = Context(recipe, Path(out), log)
     return (_data_stages(c) + _teacher_stages(c) + _student_stages(c) + _test_stages(c) + _closed_loop_stages(c)
-            + _control_stages(c))
+            + _control_stages(c) + _draft_stages(c))

@@ -78,12 +78,17 @@ class Recipe:
     closed_loop_seed: int = 1
     capacity_control: bool = False  # sft_long, gkd_long: the student trained for as long as the teacher
     lr_sweep: tuple[float, ...] = ()  # each method also at these learning rates (first student seed)
+    draft_ks: tuple[int, ...] = (2, 4, 6)  # each student as the teacher's draft, k chosen on val (): no drafts stage
+    draft_val_limit: int = 32  # the val prompts that choose k
+    draft_test_limit: int = 64  # the test prompts the drafts are measured on
 
     def __post_init__(self):
         for name in ("student_seeds", "teacher_seeds"):
             seeds = getattr(self, name)
             if not seeds or len(set(seeds)) != len(seeds) or any(not isinstance(s, int) or s < 0 for s in seeds):
                 raise ValueError(f"Recipe.{name} must be distinct integers >= 0, got {seeds!r}")
+        if any(isinstance(k, bool) or not isinstance(k, int) or k < 1 for k in self.draft_ks):
+            raise ValueError(f"Recipe.draft_ks: integers >= 1 (draft tokens per teacher pass), got {self.draft_ks!r}")
         if any(lr <= 0 or lr == self.student_lr for lr in self.lr_sweep):
             raise ValueError(f"Recipe.lr_sweep: learning rates > 0 other than student_lr, got {self.lr_sweep!r}")
 
@@ -99,7 +104,8 @@ RECIPES = {
     "smoke": Recipe(name="smoke", num_train=32, num_val=8, num_test=8, max_objects=4, tokenizer_vocab=512,
                     batch_size=4, micro_batch_size=2, teacher_epochs=2, student_init_steps=2, student_epochs=2,
                     student_train_examples=8, max_new_tokens=24, eval_batch_size=8, student_seeds=(0, 1),
-                    closed_loop_episodes=2, closed_loop_duration=2.0, capacity_control=True, lr_sweep=(3e-3,)),
+                    closed_loop_episodes=2, closed_loop_duration=2.0, capacity_control=True, lr_sweep=(3e-3,),
+                    draft_ks=(2, 3), draft_val_limit=4, draft_test_limit=8),
 }
 
 # The recipe fields each stage's result depends on, by the stage's base name; the seed is in its name.
@@ -124,14 +130,15 @@ STAGE_FIELDS = {
     "rl_lr": _DISTILLED, "rl_lr_sweep": _DISTILLED, "sft_student_lr": _SFT_STUDENT,
     "sft_student_lr_sweep": _SFT_STUDENT + _EVAL,
     "test_controls": _DISTILLED + _SFT_LONG,  # which controls it scores: its dependencies (their digests)
+    "drafts": _DISTILLED + ("draft_ks", "draft_val_limit", "draft_test_limit"),
 }
 # What the report and the later stages read of each stage family's result (a marker without them is refused)
 _TRAINED = ("run", "checkpoints", "method", "grad_clip")
-STAGE_RECORDS = {"data": ("dir",), "tokenizer": ("dir",), "test": ("rows", "predictions"),
+STAGE_RECORDS = {"data": ("dir",), "tokenizer": ("dir",), "test": ("rows", "predictions"), "drafts": ("rows",),
                  "closed_loop": ("rows", "shown"), "closed_loop_reference": ("rows", "shown"),
                  **{base: _TRAINED for base in ("teacher", "student_init", "gkd", "rl", "sft_student", "sft_long",
                                                 "gkd_long", "gkd_lr", "rl_lr", "sft_student_lr")}}
 STAGES = ("data", "tokenizer", "teacher", "teacher_sweep", "student_init", "gkd", "gkd_sweep", "rl", "rl_sweep",
           "sft_student", "sft_student_sweep", "constant_velocity", "test", "closed_loop", "closed_loop_reference",
           "sft_long", "sft_long_sweep", "gkd_long", "gkd_long_sweep", "gkd_lr", "gkd_lr_sweep", "rl_lr", "rl_lr_sweep",
-          "sft_student_lr", "sft_student_lr_sweep", "test_controls", "report")  # base names, in order
+          "sft_student_lr", "sft_student_lr_sweep", "test_controls", "drafts", "report")  # base names, in order

@@ -23,6 +23,7 @@ from distill.experiment.findings import findings, grad_norm_finding
 from distill.experiment.recipes import split_name
 from distill.experiment.rows import (
     CLOSED_METRICS,
+    DRAFT_METRICS,
     KEYS,
     METRICS,
     ROW_ORDER,
@@ -91,14 +92,39 @@ def _controls(results: dict) -> dict | None:
             **{k: res.get(k) for k in ("best_lr", "val_per_lr")}}
 
 
+def _drafts(results: dict) -> dict | None:
+    rows = ordered(stage_rows(results, ("drafts",)))
+    return {"rows": rows, "aggregate": aggregate(rows, DRAFT_METRICS)} if rows else None
+
+
+def _draft_lines(recipe, drafts: dict | None) -> list[str]:
+    if not drafts:
+        return []
+    differing = sum(r.get("answers_differing") or 0 for r in drafts["rows"])
+    return [
+        f"## Each student as the teacher's draft (speculative decoding, the first {recipe.draft_test_limit} test "
+        "prompts, greedy)",
+        "",
+        f"The student proposes k tokens (k of {list(recipe.draft_ks)}, the fastest on the first "
+        f"{recipe.draft_val_limit} val prompts), the teacher checks them in one forward "
+        "(rollout.speculative_generate). "
+        "Acceptance rate: accepted / proposed draft tokens; tokens per teacher pass: completion tokens per teacher "
+        "forward; wall ratio: the teacher alone over the teacher with the draft, on this machine. Answers that "
+        f"differ from the teacher's own: {differing} (speculative decoding keeps them).",
+        "",
+        *aggregate_table(drafts["aggregate"], DRAFT_METRICS, ROW_ORDER),
+        "",
+    ]
+
+
 def _report(out: Path, recipe, results: dict, wall_seconds: float | None) -> dict:
     rows = ordered(stage_rows(results, ("test", "constant_velocity"), KEYS))
     agg = aggregate(rows, METRICS)
     sweeps = {k: v for k, v in results.items() if split_name(k)[0].endswith("_sweep")}
-    closed, controls = _closed(results), _controls(results)
+    closed, controls, drafts = _closed(results), _controls(results), _drafts(results)
     primary = next((r for r in rows if r["name"] == "teacher" and r["seed"] == recipe.primary_teacher_seed), None)
     facts = findings(agg, rows, sweeps, closed, controls,
-                     {"stp3_l2_avg": get(primary, METRICS["stp3_l2_avg"][0])} if primary else None)
+                     {"stp3_l2_avg": get(primary, METRICS["stp3_l2_avg"][0])} if primary else None, drafts)
     curves = training_curves(out, recipe, results)
     grad = grad_norm_finding(curves)
     if grad:
@@ -108,7 +134,7 @@ def _report(out: Path, recipe, results: dict, wall_seconds: float | None) -> dic
         "recipe": dataclasses.asdict(recipe),
         "seeds": {"students": list(recipe.student_seeds), "teachers": list(recipe.teacher_seeds),
                   "teacher_of_the_students": recipe.primary_teacher_seed, "covers": _COVERS},
-        "rows": rows, "aggregate": agg, "closed_loop": closed, "controls": controls,
+        "rows": rows, "aggregate": agg, "closed_loop": closed, "controls": controls, "drafts": drafts,
         "sweeps": sweeps, "findings": facts, "stage_seconds": {k: round(v["seconds"], 1) for k, v in results.items()},
         "wall_seconds": None if wall_seconds is None else round(wall_seconds, 1), "figures": made,
         "machine": machine_info(), "figures_note": note,
@@ -204,7 +230,8 @@ def write_report(out: Path, recipe, results: dict, *, wall_seconds: float | None
     report = _report(out, recipe, results, wall_seconds)
     note = report.pop("figures_note")
     write_json(out / "report.json", report, indent=1)
-    lines = _head(recipe, results, report) + _closed_lines(recipe, report["closed_loop"])
+    lines = (_head(recipe, results, report) + _closed_lines(recipe, report["closed_loop"])
+             + _draft_lines(recipe, report["drafts"]))
     if report["controls"]:
         lines += ["## Controls (first student seed)", "",
                   format_table([(r["title"], r) for r in report["controls"]["rows"]]), ""]

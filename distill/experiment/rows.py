@@ -12,7 +12,8 @@ import math
 
 from distill.experiment.recipes import split_name
 
-__all__ = ["TITLES", "KEYS", "METRICS", "CLOSED_METRICS", "ROW_ORDER", "get", "num", "stat", "aggregate", "pm",
+__all__ = ["TITLES", "KEYS", "METRICS", "CLOSED_METRICS", "DRAFT_METRICS", "ROW_ORDER", "get", "num", "stat",
+           "aggregate", "pm",
            "seed_range", "stage_rows", "ordered", "aggregate_table"]
 
 TITLES = {"teacher": "Teacher", "gkd": "GKD student", "rl": "RL student", "sft_student": "SFT student",
@@ -41,6 +42,12 @@ CLOSED_METRICS = {
     "comfortable_rate": (("aggregate", "comfortable_rate"), "comfortable"),
     "parse_failure_rate": (("aggregate", "parse_failure_rate"), "parse failures"),
     "open_loop_stp3_l2_avg": (("open_loop", "stp3", "l2", "avg"), "open-loop ST-P3 L2, first frames"),
+}
+DRAFT_METRICS = {  # each student as the teacher's draft (the drafts stage)
+    "acceptance_rate": (("acceptance_rate",), "acceptance rate"),
+    "tokens_per_pass": (("tokens_per_pass",), "tokens per teacher pass"),
+    "wall_ratio": (("wall_ratio",), "teacher alone / with the draft (wall time)"),
+    "k": (("k",), "k (chosen on val)"),
 }
 ROW_ORDER = ("teacher", "gkd", "rl", "sft_student", "student_init", "constant_velocity", "expert")
 _PERCENT = ("format_error_rate", "collision_rate", "comfortable_rate", "parse_failure_rate")
