@@ -46,7 +46,7 @@ def main(argv=None):
 
     from distill.evaluation.evaluate import evaluate_checkpoint
     from distill.experiment.recipes import RECIPES
-    from distill.experiment.steps import checkpoints, constant_velocity_metrics, train_config
+    from distill.experiment.steps import baseline_metrics, checkpoints, train_config
     from distill.qwen3.model import CausalLM
     from distill.qwen3.tokenizer import model_vocab_size, save_tokenizer
     from distill.training.presets import model_preset
@@ -96,7 +96,7 @@ def main(argv=None):
                                 max_new_tokens=recipe.max_new_tokens, batch_size=recipe.eval_batch_size)
         rows.append({"name": ckpt.name, "stp3": m["stp3"]["l2"]["avg"], "uniad": m["uniad"]["l2"]["avg"],
                      "l2_per_step": m["l2_per_step"], "format_error_rate": m["format_error_rate"]})
-    cv = constant_velocity_metrics(data, "val")
+    cv = baseline_metrics(data, "val", "constant_velocity")
     rows.append({"name": "constant_velocity", "stp3": cv["stp3"]["l2"]["avg"], "uniad": cv["uniad"]["l2"]["avg"],
                  "l2_per_step": cv["l2_per_step"], "format_error_rate": 0.0})
 

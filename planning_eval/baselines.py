@@ -6,10 +6,20 @@
    whose displacement would point backwards (a braking car reversing) is set to zero, and so are the
    steps after it (the car has stopped).
 3. ``ground_truth``: gt_ego_fut_trajs[1:], which scores 0 L2 and 0 % collision.
+4. ``prompt_physics``: the motion the prompt's printed ego state implies, read from the rendered
+   user message (so at the printed precision): speed v = Heading Speed / 0.5 s, longitudinal
+   acceleration a = the first Can Bus value (m/s^2, the speed clipped to [0, 20] m/s), and a
+   constant curvature kappa = v_yaw / v (Steering below 0.1 m/s), integrated on a 0.05 s grid in the
+   ego frame (facing +y, +x right, positive heading = left). A strong planner that learns nothing:
+   what reading and combining the prompt's numbers is worth.
 """
 from __future__ import annotations
 
+import re
+
 import numpy as np
+
+from .prompt import render_user_message
 
 
 def constant_velocity(record: dict) -> np.ndarray:
@@ -26,12 +36,45 @@ def constant_acceleration(record: dict) -> np.ndarray:
     return np.cumsum(steps, axis=0)
 
 
+_PRINTED = {name: re.compile(pattern) for name, pattern in (
+    ("v_yaw", r"Heading Angular Velocity \(v_yaw\): \((-?[0-9.]+)\)"),
+    ("can", r"Can Bus: \((-?[0-9.]+),(-?[0-9.]+)\)"),
+    ("speed", r"Heading Speed: \((-?[0-9.]+)\)"),
+    ("steering", r"Steering: \((-?[0-9.]+)\)"))}
+_DT = 0.05  # s: the integration step of ``prompt_physics``
+
+
+def printed_ego_state(message: str) -> dict:
+    """The ego quantities ``prompt_physics`` reads from a user message, as printed."""
+    found = {}
+    for name, pattern in _PRINTED.items():
+        m = pattern.search(message)
+        if m is None:
+            raise ValueError(f"prompt_physics: the user message has no {name!r} line ({pattern.pattern})")
+        found[name] = tuple(float(g) for g in m.groups())
+    return {"v": found["speed"][0] / 0.5, "a": found["can"][0], "v_yaw": found["v_yaw"][0],
+            "steering": found["steering"][0]}
+
+
+def prompt_physics(record: dict) -> np.ndarray:
+    s = printed_ego_state(render_user_message(record))
+    v0, a = max(s["v"], 0.0), s["a"]
+    kappa = s["v_yaw"] / v0 if v0 > 0.1 else s["steering"]
+    t = np.arange(0, 3.0 + _DT / 2, _DT)  # (61,)
+    v = np.clip(v0 + a * t, 0.0, 20.0)
+    ds = 0.5 * (v[1:] + v[:-1]) * _DT  # arc length per step
+    theta = np.concatenate([[0.0], np.cumsum(kappa * ds)])  # heading along the arc
+    mid = 0.5 * (theta[1:] + theta[:-1])
+    xy = np.concatenate([np.zeros((1, 2)), np.cumsum(np.stack([-np.sin(mid), np.cos(mid)], -1) * ds[:, None], 0)])
+    return xy[10::10].copy()  # (6, 2): t = 0.5, 1.0, ..., 3.0 s
+
+
 def ground_truth(record: dict) -> np.ndarray:
     return np.asarray(record["gt_ego_fut_trajs"], np.float64)[1:7].copy()
 
 
 BASELINES = {"constant_velocity": constant_velocity, "constant_acceleration": constant_acceleration,
-             "ground_truth": ground_truth}
+             "prompt_physics": prompt_physics, "ground_truth": ground_truth}
 
 
 def predict(name: str, records: dict, tokens=None) -> dict:

@@ -206,3 +206,31 @@ def test_score_answers_and_prediction_pickle(tmp_path):
     assert m["l2_per_step"] == pytest.approx([1.0] * 6) and m["lenient"]["n_parsed"] == 2
     write_predictions(tmp_path / "p.pkl", {"a": np.ones((6, 2)), "b": None})
     assert list(load_predictions(tmp_path / "p.pkl")) == ["a"]
+
+
+@pytest.mark.parametrize("v,a,kappa", [(10.0, 0.5, 0.04), (6.0, 0.0, -0.1), (4.0, -4.0, 0.0), (0.0, 1.0, 0.0)])
+def test_prompt_physics_integrates_the_printed_ego_state(v, a, kappa):
+    """The prompt's speed, CAN-bus acceleration and yaw rate (printed exactly here), integrated
+    against the closed form of constant acceleration (clipped at a stop) on a constant-curvature arc."""
+    from planning_eval import baselines, synthetic
+    from planning_eval.prompt import render_user_message
+
+    frames = synthetic.generate_frames(1, 3, max_objects=2)
+    rec = dict(frames.records[frames.tokens[0]])
+    rec["gt_ego_lcf_feat"] = np.array([0.0, v, a, v * v * kappa, v * kappa, 4.084, 1.85, v, kappa], np.float32)
+    state = baselines.printed_ego_state(render_user_message(rec))
+    assert state == pytest.approx({"v": v, "a": a, "v_yaw": v * kappa, "steering": kappa}, abs=1e-6)
+    t = np.arange(1, 7) * 0.5
+    stop = np.inf if a >= 0 else v / -a
+    s = np.where(t < stop, v * t + 0.5 * a * t ** 2, v * stop + 0.5 * a * stop ** 2)
+    expected = np.stack([-(1 - np.cos(kappa * s)) / kappa, np.sin(kappa * s) / kappa], -1) if kappa else \
+        np.stack([0 * s, s], -1)
+    np.testing.assert_allclose(baselines.prompt_physics(rec), expected, atol=2e-3)
+    assert "prompt_physics" in baselines.BASELINES
+
+
+def test_prompt_physics_needs_the_ego_lines():
+    from planning_eval import baselines
+
+    with pytest.raises(ValueError, match="no 'v_yaw' line"):
+        baselines.printed_ego_state("Ego-States:\n - Can Bus: (0.10,0.00)\n")

@@ -1,5 +1,5 @@
 """The findings a report states, computed from its numbers: the paper's three (ordering,
-closeness, dynamics), the teacher against constant velocity, every row that collapsed, the
+closeness, dynamics), the teacher against constant velocity and the prompt's physics, every row that collapsed, the
 controls, the closed loop, the students as the teacher's drafts and their gradient norms.
 
 Contract: each finding is ``{"id", "holds", "text", ...its numbers}``; ``holds`` is True, False or
@@ -39,6 +39,17 @@ def _teacher_vs_constant_velocity(agg: dict) -> list[dict]:
              "text": f"The teacher {'beats' if t < cv else 'does not beat'} the constant-velocity baseline on "
                      f"ST-P3 average L2: {TITLES['teacher']} {pm(st)}{seed_range(st)} m vs {cv:.3f} m "
                      f"({100 * (cv - t) / cv:+.0f}% of the baseline), teacher seeds: {agg['teacher']['n_seeds']}."}]
+
+
+def _teacher_vs_prompt_physics(agg: dict) -> list[dict]:
+    """Where the teacher stands against the planner that only reads and combines the prompt's numbers."""
+    t, phys = _mean(agg, "teacher", "stp3_l2_avg"), _mean(agg, "prompt_physics", "stp3_l2_avg")
+    if t is None or phys is None:
+        return []
+    return [{"id": "teacher_vs_prompt_physics", "holds": t <= phys,
+             "text": f"Against {TITLES['prompt_physics']} ({phys:.3f} m: the printed speed, CAN-bus acceleration "
+                     f"and yaw rate integrated), the teacher's {t:.3f} m is {t / phys:.1f}x its L2: what reading the "
+                     "prompt's numbers is worth, and how much of it the teacher has learnt."}]
 
 
 def _ordering(agg: dict) -> list[dict]:
@@ -276,7 +287,8 @@ def findings(agg: dict, rows: list[dict], sweeps: dict, closed: dict | None = No
     metrics of the teacher of the students (default: the teacher row's mean); ``drafts``: the drafts
     stage's rows and aggregate (``distill.experiment.rows.DRAFT_METRICS``)."""
     teacher_l2 = (primary_teacher or {}).get("stp3_l2_avg", _mean(agg, "teacher", "stp3_l2_avg"))
-    out = _teacher_vs_constant_velocity(agg) + _ordering(agg) + _closeness(rows, teacher_l2) + _dynamics(sweeps)
+    out = _teacher_vs_constant_velocity(agg) + _teacher_vs_prompt_physics(agg) + _ordering(agg)
+    out += _closeness(rows, teacher_l2) + _dynamics(sweeps)
     out += _collapses(rows, sweeps)
     if controls:
         out += _capacity(agg, controls, teacher_l2) + _lr_sweep(agg, controls)

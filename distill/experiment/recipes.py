@@ -17,7 +17,7 @@ from distill.training.methods import method
 __all__ = ["Recipe", "RECIPES", "ROW_NAMES", "STUDENT_ROWS", "STUDENT_RUNS", "STAGE_FIELDS", "STAGE_RECORDS", "STAGES",
            "split_name", "needs_teacher"]
 
-ROW_NAMES = ("teacher", "gkd", "rl", "sft_student", "student_init", "constant_velocity")
+ROW_NAMES = ("teacher", "gkd", "rl", "sft_student", "student_init", "constant_velocity", "prompt_physics")
 STUDENT_ROWS = ("gkd", "rl", "sft_student", "student_init")  # the rows with one value per student seed
 STUDENT_RUNS = {"gkd": "gkd", "rl": "rl", "sft_student": "sft"}  # a seed's student runs: row -> training method
 
@@ -123,7 +123,7 @@ STAGE_FIELDS = {
     "data": _DATA, "tokenizer": _TOKENIZER, "teacher": _TEACHER, "teacher_sweep": _TEACHER + _EVAL,
     "student_init": _STUDENT_INIT, "gkd": _DISTILLED, "gkd_sweep": _DISTILLED, "rl": _DISTILLED,
     "rl_sweep": _DISTILLED, "sft_student": _SFT_STUDENT, "sft_student_sweep": _SFT_STUDENT + _EVAL,
-    "constant_velocity": _DATA, "test": _DISTILLED, "closed_loop": _DISTILLED + _CLOSED,
+    "baselines": _DATA, "test": _DISTILLED, "closed_loop": _DISTILLED + _CLOSED,
     "closed_loop_reference": _TEACHER + _EVAL + _CLOSED,
     "sft_long": _SFT_LONG, "sft_long_sweep": _SFT_LONG + _EVAL, "gkd_long": _DISTILLED, "gkd_long_sweep": _DISTILLED,
     "gkd_lr": _DISTILLED, "gkd_lr_sweep": _DISTILLED,
@@ -139,6 +139,6 @@ STAGE_RECORDS = {"data": ("dir",), "tokenizer": ("dir",), "test": ("rows", "pred
                  **{base: _TRAINED for base in ("teacher", "student_init", "gkd", "rl", "sft_student", "sft_long",
                                                 "gkd_long", "gkd_lr", "rl_lr", "sft_student_lr")}}
 STAGES = ("data", "tokenizer", "teacher", "teacher_sweep", "student_init", "gkd", "gkd_sweep", "rl", "rl_sweep",
-          "sft_student", "sft_student_sweep", "constant_velocity", "test", "closed_loop", "closed_loop_reference",
+          "sft_student", "sft_student_sweep", "baselines", "test", "closed_loop", "closed_loop_reference",
           "sft_long", "sft_long_sweep", "gkd_long", "gkd_long_sweep", "gkd_lr", "gkd_lr_sweep", "rl_lr", "rl_lr_sweep",
           "sft_student_lr", "sft_student_lr_sweep", "test_controls", "drafts", "report")  # base names, in order

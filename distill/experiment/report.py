@@ -118,7 +118,7 @@ def _draft_lines(recipe, drafts: dict | None) -> list[str]:
 
 
 def _report(out: Path, recipe, results: dict, wall_seconds: float | None) -> dict:
-    rows = ordered(stage_rows(results, ("test", "constant_velocity"), KEYS))
+    rows = ordered(stage_rows(results, ("test", "baselines"), KEYS))
     agg = aggregate(rows, METRICS)
     sweeps = {k: v for k, v in results.items() if split_name(k)[0].endswith("_sweep")}
     closed, controls, drafts = _closed(results), _controls(results), _drafts(results)

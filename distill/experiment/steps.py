@@ -31,8 +31,8 @@ from planning_eval import closed_loop as sim
 from planning_eval.metrics import score
 
 __all__ = ["rel", "checkpoints", "train_config", "make_data", "make_tokenizer", "random_init", "train_run", "sweep",
-           "choose", "best_learning_rate", "test_rows", "constant_velocity_metrics", "constant_velocity", "drive_rows",
-           "FIGURE_EPISODES"]
+           "choose", "best_learning_rate", "test_rows", "BASELINE_ROWS", "baseline_metrics", "baseline_rows",
+           "drive_rows", "FIGURE_EPISODES"]
 
 FIGURE_EPISODES = 4  # the closed-loop episodes a stage keeps for the report's figure
 
@@ -171,18 +171,21 @@ def test_rows(recipe: Recipe, out: Path, names: dict[str, str]) -> dict:
     return {"rows": rows, "predictions": predictions}
 
 
-def constant_velocity_metrics(data: Path, split: str) -> dict:
-    """``planning_eval.metrics.score`` of the constant-velocity baseline on every frame of ``split``."""
+BASELINE_ROWS = ("constant_velocity", "prompt_physics")  # the planners of the table that learn nothing
+
+
+def baseline_metrics(data: Path, split: str, name: str = "constant_velocity") -> dict:
+    """``planning_eval.metrics.score`` of the baseline ``name`` on every frame of ``split``."""
     tokens = [r["token"] for r in load_messages(layout.split_file(data, split))]
     records = load_info(layout.info_file(data))
-    return score(baselines.predict("constant_velocity", records, tokens),
+    return score(baselines.predict(name, records, tokens),
                  load_ground_truth(layout.gt_dir(data, split, must_exist=True), tokens=tokens), tokens=tokens)
 
 
-def constant_velocity(out: Path) -> dict:
-    """The constant-velocity baseline on the test split, as a row of the test table."""
-    return {"rows": {"constant_velocity": {"params": 0, **constant_velocity_metrics(out / "data", "test"),
-                                           "checkpoint": None}}}
+def baseline_rows(out: Path) -> dict:
+    """The baselines of ``BASELINE_ROWS`` on the test split, as rows of the test table."""
+    return {"rows": {name: {"params": 0, **baseline_metrics(out / "data", "test", name), "checkpoint": None}
+                     for name in BASELINE_ROWS}}
 
 
 def _shown(episodes: list, runs: dict) -> list[dict]:
