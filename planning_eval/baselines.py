@@ -56,17 +56,25 @@ def printed_ego_state(message: str) -> dict:
             "steering": found["steering"][0]}
 
 
+def physics(v: np.ndarray, a: np.ndarray, v_yaw: np.ndarray, steering: np.ndarray) -> np.ndarray:
+    """(F, 6, 2) positions at t = 0.5 .. 3 s of the motion ``prompt_physics`` reads (module
+    docstring), for (F,) arrays of the printed speed (m/s), acceleration, yaw rate and steering."""
+    v0 = np.maximum(np.asarray(v, np.float64), 0.0)[:, None]
+    moving = v0 > 0.1
+    kappa = np.where(moving, np.asarray(v_yaw, np.float64)[:, None] / np.where(moving, v0, 1.0),
+                     np.asarray(steering, np.float64)[:, None])  # (F, 1)
+    t = np.arange(0, 3.0 + _DT / 2, _DT)[None]  # (1, 61)
+    speed = np.clip(v0 + np.asarray(a, np.float64)[:, None] * t, 0.0, 20.0)
+    ds = 0.5 * (speed[:, 1:] + speed[:, :-1]) * _DT  # (F, 60) arc length per step
+    theta = np.concatenate([np.zeros_like(ds[:, :1]), np.cumsum(kappa * ds, 1)], 1)  # heading along the arc
+    mid = 0.5 * (theta[:, 1:] + theta[:, :-1])
+    steps = np.stack([-np.sin(mid), np.cos(mid)], -1) * ds[..., None]  # (F, 60, 2)
+    return np.cumsum(steps, 1)[:, 9::10]  # (F, 6, 2)
+
+
 def prompt_physics(record: dict) -> np.ndarray:
     s = printed_ego_state(render_user_message(record))
-    v0, a = max(s["v"], 0.0), s["a"]
-    kappa = s["v_yaw"] / v0 if v0 > 0.1 else s["steering"]
-    t = np.arange(0, 3.0 + _DT / 2, _DT)  # (61,)
-    v = np.clip(v0 + a * t, 0.0, 20.0)
-    ds = 0.5 * (v[1:] + v[:-1]) * _DT  # arc length per step
-    theta = np.concatenate([[0.0], np.cumsum(kappa * ds)])  # heading along the arc
-    mid = 0.5 * (theta[1:] + theta[:-1])
-    xy = np.concatenate([np.zeros((1, 2)), np.cumsum(np.stack([-np.sin(mid), np.cos(mid)], -1) * ds[:, None], 0)])
-    return xy[10::10].copy()  # (6, 2): t = 0.5, 1.0, ..., 3.0 s
+    return physics(*(np.array([s[k]]) for k in ("v", "a", "v_yaw", "steering")))[0]
 
 
 def ground_truth(record: dict) -> np.ndarray:

@@ -40,7 +40,7 @@ def test_smoke_recipe_runs_every_stage_and_reports_every_row(smoke_run):
     assert f"torch CPU capability {machine['cpu_capability']}" in (out / "report.md").read_text()
     # one row per model and seed: the teacher per teacher seed, the students per student seed
     seeds = {(r["name"], r["seed"]) for r in on_disk["rows"]}
-    assert seeds == ({("teacher", 0), ("constant_velocity", None), ("prompt_physics", None)}
+    assert seeds == ({("teacher", 0), ("constant_velocity", None), ("prompt_physics", None), ("floor", None)}
                      | {(n, s) for n in STUDENT_ROWS for s in recipe.student_seeds})
     assert set(on_disk["aggregate"]) == set(ROW_NAMES)
     for name, agg in on_disk["aggregate"].items():

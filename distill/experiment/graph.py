@@ -112,7 +112,7 @@ def _scored_deps(s: int) -> tuple[str, ...]:
 
 def _test_stages(c: Context) -> list[Node]:
     rc = c.recipe
-    nodes = [Node("baselines", ("data",), lambda r: steps.baseline_rows(c.out))]
+    nodes = [Node("baselines", ("data",), lambda r: steps.baseline_rows(c.recipe, c.out))]
     for t in rc.teacher_seeds:
         nodes.append(Node(f"test.t{t}", (f"teacher_sweep.t{t}",), lambda r, t=t: steps.test_rows(
             rc, c.out, {f"teacher.t{t}": c.best(r, f"teacher_sweep.t{t}")})))

@@ -17,7 +17,7 @@ from distill.training.methods import method
 __all__ = ["Recipe", "RECIPES", "ROW_NAMES", "STUDENT_ROWS", "STUDENT_RUNS", "STAGE_FIELDS", "STAGE_RECORDS", "STAGES",
            "split_name", "needs_teacher"]
 
-ROW_NAMES = ("teacher", "gkd", "rl", "sft_student", "student_init", "constant_velocity", "prompt_physics")
+ROW_NAMES = ("teacher", "gkd", "rl", "sft_student", "student_init", "constant_velocity", "prompt_physics", "floor")
 STUDENT_ROWS = ("gkd", "rl", "sft_student", "student_init")  # the rows with one value per student seed
 STUDENT_RUNS = {"gkd": "gkd", "rl": "rl", "sft_student": "sft"}  # a seed's student runs: row -> training method
 
@@ -81,6 +81,8 @@ class Recipe:
     draft_ks: tuple[int, ...] = (2, 4, 6)  # each student as the teacher's draft, k chosen on val (): no drafts stage
     draft_val_limit: int = 32  # the val prompts that choose k
     draft_test_limit: int = 64  # the test prompts the drafts are measured on
+    floor_draws: int = 200_000  # fresh frames of the learnable floor's estimate (planning_eval.floor); 0: none
+    floor_k: int = 32  # nearest frames averaged per test frame
 
     def __post_init__(self):
         for name in ("student_seeds", "teacher_seeds"):
@@ -105,7 +107,7 @@ RECIPES = {
                     batch_size=4, micro_batch_size=2, teacher_epochs=2, student_init_steps=2, student_epochs=2,
                     student_train_examples=8, max_new_tokens=24, eval_batch_size=8, student_seeds=(0, 1),
                     closed_loop_episodes=2, closed_loop_duration=2.0, capacity_control=True, lr_sweep=(3e-3,),
-                    draft_ks=(2, 3), draft_val_limit=4, draft_test_limit=8),
+                    draft_ks=(2, 3), draft_val_limit=4, draft_test_limit=8, floor_draws=2000, floor_k=8),
 }
 
 # The recipe fields each stage's result depends on, by the stage's base name; the seed is in its name.
@@ -123,7 +125,7 @@ STAGE_FIELDS = {
     "data": _DATA, "tokenizer": _TOKENIZER, "teacher": _TEACHER, "teacher_sweep": _TEACHER + _EVAL,
     "student_init": _STUDENT_INIT, "gkd": _DISTILLED, "gkd_sweep": _DISTILLED, "rl": _DISTILLED,
     "rl_sweep": _DISTILLED, "sft_student": _SFT_STUDENT, "sft_student_sweep": _SFT_STUDENT + _EVAL,
-    "baselines": _DATA, "test": _DISTILLED, "closed_loop": _DISTILLED + _CLOSED,
+    "baselines": _DATA + ("floor_draws", "floor_k"), "test": _DISTILLED, "closed_loop": _DISTILLED + _CLOSED,
     "closed_loop_reference": _TEACHER + _EVAL + _CLOSED,
     "sft_long": _SFT_LONG, "sft_long_sweep": _SFT_LONG + _EVAL, "gkd_long": _DISTILLED, "gkd_long_sweep": _DISTILLED,
     "gkd_lr": _DISTILLED, "gkd_lr_sweep": _DISTILLED,

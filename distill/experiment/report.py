@@ -141,6 +141,15 @@ def _report(out: Path, recipe, results: dict, wall_seconds: float | None) -> dic
     }
 
 
+def _baselines_note(recipe) -> list[str]:
+    floor = (f" The learnable floor: the prompt's physics plus the mean residual of the {recipe.floor_k} frames, of "
+             f"{recipe.floor_draws:,} fresh draws of the generator, whose printed ego state is nearest "
+             "(planning_eval.floor): an estimate from above of the best any planner can do from the prompt."
+             if recipe.floor_draws else "")
+    return ["Prompt physics reads the printed speed, CAN-bus acceleration and yaw rate and integrates them "
+            "(planning_eval.baselines.prompt_physics): a planner that learns nothing." + floor, ""]
+
+
 def _head(recipe, results: dict, report: dict) -> list[str]:
     rows = report["rows"]
     primary = next((r for r in rows if r["name"] == "teacher" and r["seed"] == recipe.primary_teacher_seed), None)
@@ -169,6 +178,7 @@ def _head(recipe, results: dict, report: dict) -> list[str]:
         "",
         *aggregate_table(report["aggregate"], METRICS, ROW_ORDER),
         "",
+        *_baselines_note(recipe),
         "## What this run shows",
         "",
         *[f"- {f['text']}" for f in report["findings"]],

@@ -18,7 +18,7 @@ __all__ = ["TITLES", "KEYS", "METRICS", "CLOSED_METRICS", "DRAFT_METRICS", "ROW_
 
 TITLES = {"teacher": "Teacher", "gkd": "GKD student", "rl": "RL student", "sft_student": "SFT student",
           "student_init": "Student before distillation", "constant_velocity": "Constant velocity",
-          "prompt_physics": "Prompt physics (learns nothing)",
+          "prompt_physics": "Prompt physics (learns nothing)", "floor": "Learnable floor (estimate)",
           "expert": "Expert replay", "sft_long": "SFT student, teacher's budget",
           "gkd_long": "GKD student, teacher's budget",
           "gkd_best_lr": "GKD student, its best lr", "rl_best_lr": "RL student, its best lr",
@@ -50,7 +50,8 @@ DRAFT_METRICS = {  # each student as the teacher's draft (the drafts stage)
     "wall_ratio": (("wall_ratio",), "teacher alone / with the draft (wall time)"),
     "k": (("k",), "k (chosen on val)"),
 }
-ROW_ORDER = ("teacher", "gkd", "rl", "sft_student", "student_init", "constant_velocity", "prompt_physics", "expert")
+ROW_ORDER = ("teacher", "gkd", "rl", "sft_student", "student_init", "constant_velocity", "prompt_physics", "floor",
+             "expert")
 _PERCENT = ("format_error_rate", "collision_rate", "comfortable_rate", "parse_failure_rate")
 
 

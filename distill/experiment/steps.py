@@ -28,6 +28,7 @@ from distill.training.presets import model_preset, tiny
 from distill.training.trainer import train
 from planning_eval import baselines, layout, load_ground_truth, load_info, load_messages, synthetic
 from planning_eval import closed_loop as sim
+from planning_eval.floor import knn_floor
 from planning_eval.metrics import score
 
 __all__ = ["rel", "checkpoints", "train_config", "make_data", "make_tokenizer", "random_init", "train_run", "sweep",
@@ -182,10 +183,19 @@ def baseline_metrics(data: Path, split: str, name: str = "constant_velocity") ->
                  load_ground_truth(layout.gt_dir(data, split, must_exist=True), tokens=tokens), tokens=tokens)
 
 
-def baseline_rows(out: Path) -> dict:
-    """The baselines of ``BASELINE_ROWS`` on the test split, as rows of the test table."""
-    return {"rows": {name: {"params": 0, **baseline_metrics(out / "data", "test", name), "checkpoint": None}
-                     for name in BASELINE_ROWS}}
+def baseline_rows(recipe: Recipe, out: Path) -> dict:
+    """The baselines of ``BASELINE_ROWS`` on the test split, as rows of the test table, and the
+    learnable floor's estimate (``planning_eval.floor.knn_floor``, ``recipe.floor_draws`` fresh
+    frames, ``recipe.floor_k`` nearest) unless ``floor_draws`` is 0."""
+    data = out / "data"
+    rows = {name: {"params": 0, **baseline_metrics(data, "test", name), "checkpoint": None} for name in BASELINE_ROWS}
+    if recipe.floor_draws:
+        tokens = [r["token"] for r in load_messages(layout.split_file(data, "test"))]
+        preds = knn_floor(load_info(layout.info_file(data)), tokens, draws=recipe.floor_draws, k=recipe.floor_k)
+        gt = load_ground_truth(layout.gt_dir(data, "test", must_exist=True), tokens=tokens)
+        rows["floor"] = {"params": 0, **score(preds, gt, tokens=tokens), "checkpoint": None,
+                         "draws": recipe.floor_draws, "k": recipe.floor_k}
+    return {"rows": rows}
 
 
 def _shown(episodes: list, runs: dict) -> list[dict]:
