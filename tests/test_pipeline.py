@@ -274,14 +274,35 @@ def test_recipe_seeds_are_checked():
 def test_best_learning_rate_keeps_the_shared_rate_on_a_tie():
     from distill.experiment.steps import best_learning_rate
 
-    def swept(l2, format_errors=0.0):
-        return {"best_stp3_l2_avg": l2, "best_format_error_rate": format_errors, "best": "checkpoint"}
+    def swept(filled):
+        return {"best_filled_stp3_l2_avg": filled, "best": "checkpoint"}
 
     shared, higher = (1e-3, swept(2.0)), (3e-3, swept(2.5))
     assert best_learning_rate([shared, (3e-4, swept(2.0)), higher])[0] == 1e-3  # a tie: the first listed
     assert best_learning_rate([shared, (3e-4, swept(1.9)), higher])[0] == 3e-4
-    assert best_learning_rate([shared, (3e-4, swept(1.0, format_errors=0.6)), higher])[0] == 1e-3
-    assert best_learning_rate([(1e-3, swept(None)), higher])[0] == 3e-3  # no L2 ranks after any L2
+
+
+def test_the_checkpoint_rule_is_one_number_per_checkpoint(tmp_path):
+    """A checkpoint that fails one frame of many is not passed over for a much worse one (the old
+    rule's failure), and the filled L2 scores an unparsed frame as constant velocity."""
+    from distill.experiment.steps import choose, filled_l2
+    from planning_eval import baselines, layout, load_info, load_messages, synthetic
+    from planning_eval.loaders import write_predictions
+
+    rows = [{"checkpoint": "a", "name": "epoch_1", "stp3_l2_avg": 1.3, "format_error_rate": 0.0,
+             "filled_stp3_l2_avg": 1.3},
+            {"checkpoint": "b", "name": "epoch_2", "stp3_l2_avg": 0.98, "format_error_rate": 1 / 32,
+             "filled_stp3_l2_avg": 1.0},
+            {"checkpoint": "c", "name": "epoch_3", "stp3_l2_avg": 1.0, "format_error_rate": 0.0,
+             "filled_stp3_l2_avg": 1.0}]
+    assert choose(rows)["best_name"] == "epoch_3"  # a tie: the later checkpoint
+    assert choose(rows[:2])["best_name"] == "epoch_2"
+    synthetic.write_dataset(tmp_path, 4, 6, 0)
+    tokens = [r["token"] for r in load_messages(layout.split_file(tmp_path, "val"))]
+    cv = baselines.predict("constant_velocity", load_info(layout.info_file(tmp_path)), tokens)
+    write_predictions(tmp_path / "cv.pkl", cv)
+    write_predictions(tmp_path / "half.pkl", {t: cv[t] for t in tokens[:3]})  # three frames unparsed
+    assert filled_l2(tmp_path, "val", tmp_path / "half.pkl") == filled_l2(tmp_path, "val", tmp_path / "cv.pkl")
 
 
 @pytest.mark.slow

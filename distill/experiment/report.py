@@ -34,6 +34,7 @@ from distill.experiment.rows import (
     ordered,
     stage_rows,
 )
+from distill.experiment.steps import CHECKPOINT_RULE
 from planning_eval.files import atomic_write_text
 from planning_eval.loaders import write_json
 from planning_eval.metrics import format_table
@@ -210,7 +211,9 @@ def _tail(results: dict, report: dict, wall_seconds: float | None, note: str | N
         "",
         format_table([(r["title"] + (f" (seed {r['seed']})" if r["seed"] is not None else ""), r)
                       for r in report["rows"]]),
-        "## Checkpoints (val ST-P3 avg L2 per checkpoint; chosen)",
+        "## Checkpoints (val ST-P3 avg L2 per checkpoint on its parsed frames; chosen)",
+        "",
+        f"Every row's checkpoint is chosen by one rule: {CHECKPOINT_RULE}.",
         "",
         "| Run | chosen | per checkpoint |",
         "|---|---|---|",

@@ -29,11 +29,12 @@ from distill.training.trainer import train
 from planning_eval import baselines, layout, load_ground_truth, load_info, load_messages, synthetic
 from planning_eval import closed_loop as sim
 from planning_eval.floor import knn_floor
+from planning_eval.loaders import load_predictions
 from planning_eval.metrics import score
 
 __all__ = ["rel", "checkpoints", "train_config", "make_data", "make_tokenizer", "random_init", "train_run", "sweep",
-           "choose", "best_learning_rate", "test_rows", "BASELINE_ROWS", "baseline_metrics", "baseline_rows",
-           "drive_rows", "FIGURE_EPISODES"]
+           "choose", "CHECKPOINT_RULE", "filled_l2", "best_learning_rate", "test_rows", "BASELINE_ROWS",
+           "baseline_metrics", "baseline_rows", "drive_rows", "FIGURE_EPISODES"]
 
 FIGURE_EPISODES = 4  # the closed-loop episodes a stage keeps for the report's figure
 
@@ -123,35 +124,45 @@ def sweep(recipe: Recipe, out: Path, name: str, run: str, log) -> dict:
             m = evaluate_checkpoint(ckpt, out / "data", "val", dest, max_new_tokens=recipe.max_new_tokens,
                                     batch_size=recipe.eval_batch_size, limit=recipe.val_limit, progress=False)
         l2 = (m["stp3"]["l2"] or {}).get("avg")
+        filled = filled_l2(out / "data", "val", dest / "pred.pkl", recipe.val_limit)
         rows.append({"checkpoint": rel(out, ckpt), "name": ckpt.name, "stp3_l2_avg": l2,
-                     "format_error_rate": m["format_error_rate"]})
+                     "format_error_rate": m["format_error_rate"], "filled_stp3_l2_avg": filled})
         log(f"  {name} {ckpt.name}: ST-P3 avg L2 {l2 if l2 is None else round(l2, 3)}, "
-            f"format errors {100 * m['format_error_rate']:.1f}%")
+            f"format errors {100 * m['format_error_rate']:.1f}%, every frame (unparsed: constant velocity) "
+            f"{filled:.3f}")
     if not rows:
         raise RuntimeError(f"{out / run}: no checkpoint to sweep")
     return {"rows": rows, **choose(rows)}
 
 
+CHECKPOINT_RULE = ("the lowest ST-P3 average L2 on val over every frame, an unparsed answer scored as the "
+                   "constant-velocity plan (what a planner falls back to); on a tie the later checkpoint")
+
+
+def filled_l2(data: Path, split: str, pred_file: Path, limit: int | None = None) -> float:
+    """ST-P3 average L2 of a checkpoint's predictions on every frame of ``split`` (the first ``limit``),
+    a frame it did not parse scored as the constant-velocity plan."""
+    tokens = [r["token"] for r in load_messages(layout.split_file(data, split))][:limit]
+    fallback = baselines.predict("constant_velocity", load_info(layout.info_file(data)), tokens)
+    parsed = load_predictions(pred_file)
+    preds = {t: parsed.get(t, fallback[t]) for t in tokens}
+    gt = load_ground_truth(layout.gt_dir(data, split, must_exist=True), tokens=tokens)
+    return float(score(preds, gt, tokens=tokens)["stp3"]["l2"]["avg"])
+
+
 def choose(rows: list[dict]) -> dict:
-    """The sweep's rule: the lowest val L2 among the checkpoints whose format error rate is within
-    2 points of the best rate; the last checkpoint when none parsed a frame."""
-    best_rate = min(r["format_error_rate"] for r in rows)
-    eligible = [r for r in rows if r["format_error_rate"] <= best_rate + 0.02 and r["stp3_l2_avg"] is not None]
-    best = min(eligible, key=lambda r: r["stp3_l2_avg"]) if eligible else rows[-1]
+    """The sweep's rule (``CHECKPOINT_RULE``): one number per checkpoint, so one failed frame costs
+    its constant-velocity error, never a much worse L2 on the frames that parsed."""
+    best = min(reversed(rows), key=lambda r: r["filled_stp3_l2_avg"])
     return {"best": best["checkpoint"], "best_name": best["name"], "best_stp3_l2_avg": best["stp3_l2_avg"],
-            "best_format_error_rate": best["format_error_rate"]}
+            "best_format_error_rate": best["format_error_rate"], "best_filled_stp3_l2_avg": best["filled_stp3_l2_avg"]}
 
 
 def best_learning_rate(candidates: list[tuple[float, dict]]) -> tuple[float, dict]:
-    """The (learning rate, val sweep result) of the lowest val ST-P3 L2 (``best_stp3_l2_avg``) among
-    ``candidates``, a rate whose chosen checkpoint fails the format more often than not
-    (``best_format_error_rate`` > 0.5) or has no L2 ranked last; on a tie the earlier candidate wins
-    (the pipeline lists the shared rate first)."""
-    def key(c):
-        res = c[1]
-        l2 = res["best_stp3_l2_avg"]
-        return res["best_format_error_rate"] > 0.5, l2 if l2 is not None else float("inf")
-    return min(candidates, key=key)
+    """The (learning rate, val sweep result) whose chosen checkpoint has the lowest val L2 over every
+    frame (``best_filled_stp3_l2_avg``: the checkpoint rule's number, ``CHECKPOINT_RULE``) among
+    ``candidates``; on a tie the earlier candidate wins (the pipeline lists the shared rate first)."""
+    return min(candidates, key=lambda c: c[1]["best_filled_stp3_l2_avg"])
 
 
 def _num_params(ckpt) -> int:
