@@ -1,8 +1,9 @@
 """Train a planner: ``python train.py --method METHOD --config PRESET --data DIR --model PRESET_OR_CKPT
 [--teacher CKPT] --out RUN [--resume DIR] [--section.field=value ...]`` (also under torchrun).
 
-``--dry-run [--world-size N]`` builds the configured models on the meta device and prints parameter
-counts, the FSDP layout and a per-GPU memory estimate (docs/memory_plan.md), without weights or a GPU.
+``--dry-run [--world-size N | --nnodes N --nproc-per-node P]`` builds the configured models on the meta
+device and prints parameter counts, the FSDP layout (with ``--dist.replicate``: hybrid sharding) and a
+per-GPU memory estimate (docs/memory_plan.md), without weights or a GPU. Launching: docs/launch.md.
 
 Outputs: ``RUN/epoch_<k>/`` (and ``RUN/step_<n>/``) HF model directories with the tokenizer,
 ``run_config.json`` and the resume state; ``RUN/metrics.jsonl``. See docs/training.md.
@@ -13,7 +14,8 @@ import sys
 
 from distill.training import methods
 from distill.training.config import apply_overrides, describe
-from distill.training.dryrun import dry_run
+from distill.training.distributed import check_replicate
+from distill.training.dryrun import dry_run, launch_layout
 from distill.training.presets import RUN_PRESETS, build_preset
 from distill.training.trainer import main_entry
 
@@ -39,7 +41,10 @@ def parse_args(argv=None):
     p.add_argument("--allow-data-change", action="store_true",
                    help="--resume although the training file changed since the checkpoint was written")
     p.add_argument("--dry-run", action="store_true", help="print parameters, FSDP layout and memory; train nothing")
-    p.add_argument("--world-size", type=int, default=8, help="GPUs the dry run plans for")
+    p.add_argument("--world-size", type=int, default=None, help="GPUs the dry run plans for (default 8: one node)")
+    p.add_argument("--nnodes", type=int, default=1, help="nodes the dry run plans for (world: nnodes x nproc-per-node)")
+    p.add_argument("--nproc-per-node", "--nproc_per_node", type=int, default=None,
+                   help="GPUs per node the dry run plans for (default 8, or --world-size / --nnodes)")
     args, overrides = p.parse_known_args(argv)
     if args.method not in methods.METHODS:
         p.error(f"unknown method {args.method!r}: expected one of {methods.names()}")
@@ -49,6 +54,9 @@ def parse_args(argv=None):
         cfg = build_preset(args.config, args.method, student=args.model, teacher=args.teacher)
         cfg = dataclasses.replace(cfg, out=args.out or "", data=dataclasses.replace(cfg.data, path=args.data or ""))
         cfg = apply_overrides(cfg, overrides)
+        if args.dry_run:
+            args.world_size, args.nnodes = launch_layout(args.world_size, args.nnodes, args.nproc_per_node)
+            check_replicate(cfg.dist.replicate, args.world_size)
     except ValueError as e:
         p.error(str(e))
     return cfg, args
@@ -57,7 +65,10 @@ def parse_args(argv=None):
 def main(argv=None):
     cfg, args = parse_args(argv)
     if args.dry_run:
-        return dry_run(cfg, world_size=args.world_size)
+        try:
+            return dry_run(cfg, world_size=args.world_size, nnodes=args.nnodes)
+        except ValueError as e:  # a layout the config refuses (e.g. a batch that does not split over the ranks)
+            raise SystemExit(f"train.py --dry-run: {e}") from None
     return main_entry(cfg, resume=args.resume, overwrite=args.overwrite, allow_data_change=args.allow_data_change)
 
 

@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal, Optional
 
 from distill.training import methods
+from distill.training.preemption import signal_number
 
 __all__ = [
     "ModelConfig", "DataConfig", "TrainConfig", "GKDConfig", "RLConfig", "SamplingConfig",
@@ -154,6 +155,12 @@ class TrainConfig:
     """With a teacher, on the CPU: the teacher's forward over the step's prompts runs in a second thread during the
     rollout, and afterwards only the completions go through it (distill/training/teacher_prompts.py). The teacher's
     floats change by reduction order (~1e-6), hence off by default; needs an unsharded teacher."""
+    preempt_signals: tuple[str, ...] = ("SIGTERM", "SIGUSR1")
+    """Signals that end the run after the step in flight, with a resumable checkpoint and exit status 75
+    (distill/training/preemption.py; what schedulers send before a kill); empty: their default actions."""
+    tensorboard: bool = False
+    """Rank 0 also writes the numbers of metrics.jsonl as TensorBoard scalars to RUN/tb/ (the optional
+    tensorboard extra; without it the run logs so once and goes on; distill/training/curves.py)."""
 
     def __post_init__(self) -> None:
         _check_literals("train", self)
@@ -165,6 +172,11 @@ class TrainConfig:
             _check_positive("train", name, getattr(self, name))
         if len(self.betas) != 2 or not all(math.isfinite(b) and 0.0 <= b < 1.0 for b in self.betas):
             raise ValueError(f"train.betas must be two numbers in [0, 1), got {self.betas!r}")
+        for name in self.preempt_signals:
+            try:
+                signal_number(name)
+            except ValueError as e:
+                raise ValueError(f"train.preempt_signals: {e}") from None
 
     def layout(self, world_size: int) -> tuple[int, int]:
         """(per-rank micro-batch, accumulation steps) for ``world_size`` ranks."""
@@ -273,9 +285,14 @@ class DistConfig:
     timeout_minutes: float = 60.0
     """Timeout of the process group's collectives (init_process_group), the waits around a checkpoint
     write included: rank 0 writes the consolidated safetensors while the other ranks wait."""
+    replicate: int = 1
+    """Hybrid sharding (HSDP): the student (and a sharded teacher) is FSDP-sharded inside groups of
+    world / replicate ranks and replicated across the groups; 1 = one flat FSDP over every rank.
+    Must divide the world size; the number of nodes keeps the all-gathers inside a node (docs/launch.md)."""
 
     def __post_init__(self) -> None:
         _check_positive("dist", "timeout_minutes", self.timeout_minutes)
+        _check_positive("dist", "replicate", self.replicate)
 
 
 @dataclass(frozen=True)
@@ -486,7 +503,8 @@ def format_config(cfg: RunConfig) -> str:
 # Fields that may differ between a run and its resumption.
 _RESUME_FREE = {"out", "log.every_steps", "log.tqdm", "log.token_metrics", "sampling.cuda_graph",
                 "sampling.share_prefix", "sampling.rollout_threads", "train.overlap_teacher_prompts",
-                "checkpoint.dtype", "dist.timeout_minutes"}
+                "train.preempt_signals", "train.tensorboard",
+                "checkpoint.dtype", "dist.timeout_minutes", "dist.replicate"}
 
 
 def config_diff(a: RunConfig, b: RunConfig, ignore=_RESUME_FREE) -> list[str]:

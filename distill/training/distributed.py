@@ -1,12 +1,14 @@
 """Process group, FSDP2 sharding and the collectives the training loop needs.
 
-``setup`` -> ``Dist`` (a process group under torchrun, with ``dist.timeout_minutes``; a single
-process otherwise), ``shard_model`` (FSDP2 per decoder block, then the root; ``hidden_states`` an
-FSDP forward method), ``gather_for_inference`` (the rollouts' full-weight copy), ``clip_grad_norm``
-(the global norm), the DCP resume state (``resume_state_dict`` / ``load_resume_state_dict``, each
-rank its own shards), ``export_state_dict`` (the consolidated weights on rank 0), and
-``broadcast_object`` / ``any_rank``; all trivial in one process. The contract of each is in
-docs/training.md ("The process group and FSDP2").
+``setup`` -> ``Dist`` (a process group under torchrun, with ``dist.timeout_minutes``, and with
+``dist.replicate`` > 1 the 2-D (replicate, shard) mesh of hybrid sharding; a single process
+otherwise), ``shard_model`` (FSDP2 per decoder block, then the root, over the flat or the 2-D
+mesh; ``hidden_states`` an FSDP forward method), ``gather_for_inference`` (the rollouts'
+full-weight copy), ``clip_grad_norm`` (the global norm), the DCP resume state
+(``resume_state_dict`` / ``load_resume_state_dict``, each rank its own shards),
+``export_state_dict`` (the consolidated weights on rank 0), and ``broadcast_object`` /
+``any_rank``; all trivial in one process. The contract of each is in docs/training.md ("The
+process group and FSDP2"); launching on several nodes and choosing ``dist.replicate``: docs/launch.md.
 """
 from __future__ import annotations
 
@@ -25,24 +27,29 @@ from torch.distributed.checkpoint.state_dict import (
     set_optimizer_state_dict,
     set_state_dict,
 )
-from torch.distributed.device_mesh import init_device_mesh
+from torch.distributed.device_mesh import DeviceMesh, init_device_mesh
 from torch.distributed.fsdp import FSDPModule, MixedPrecisionPolicy, fully_shard, register_fsdp_forward_method
 from torch.distributed.tensor import DTensor
 
-__all__ = ["Dist", "setup", "teardown", "shard_model", "fsdp_units", "set_grad_sync", "gather_for_inference",
-           "all_reduce_sum", "clip_grad_norm", "model_state_dict", "optim_state_dict", "load_optim_state_dict",
-           "resume_state_dict", "load_resume_state_dict", "export_state_dict", "broadcast_object",
-           "any_rank", "DEFAULT_TIMEOUT_MINUTES"]
+__all__ = ["Dist", "setup", "hybrid_mesh", "check_replicate", "teardown", "shard_model", "fsdp_units",
+           "set_grad_sync", "gather_for_inference", "all_reduce_sum", "clip_grad_norm", "model_state_dict",
+           "optim_state_dict", "load_optim_state_dict", "resume_state_dict", "load_resume_state_dict",
+           "export_state_dict", "broadcast_object", "any_rank", "DEFAULT_TIMEOUT_MINUTES"]
 
 DEFAULT_TIMEOUT_MINUTES = 60.0  # distill.training.config.DistConfig.timeout_minutes
 
 
 @dataclass(frozen=True)
 class Dist:
+    """This process's place in the run. ``replicate``: the hybrid-sharding degree (``dist.replicate``);
+    ``mesh``: its 2-D (replicate, shard) mesh when replicate > 1, else None (flat FSDP over the world)."""
+
     rank: int = 0
     world_size: int = 1
     local_rank: int = 0
     device: torch.device = torch.device("cpu")
+    replicate: int = 1
+    mesh: DeviceMesh | None = None
 
     @property
     def is_main(self) -> bool:
@@ -53,12 +60,30 @@ class Dist:
         return self.world_size > 1
 
 
-def setup(device: str | None = None, timeout_minutes: float = DEFAULT_TIMEOUT_MINUTES) -> Dist:
+def check_replicate(replicate: int, world_size: int) -> int:
+    """The shard group size ``world_size / replicate``; a ValueError when ``replicate`` does not divide it."""
+    if not (isinstance(replicate, int) and replicate >= 1 and world_size % replicate == 0):
+        divisors = [k for k in range(1, world_size + 1) if world_size % k == 0]
+        raise ValueError(f"dist.replicate={replicate!r} does not divide the world size {world_size}: the student is "
+                         f"sharded over world / replicate ranks; choose one of {divisors}")
+    return world_size // replicate
+
+
+def hybrid_mesh(device_type: str, world_size: int, replicate: int) -> DeviceMesh:
+    """The 2-D mesh of hybrid sharding: ``replicate`` groups of ``world_size / replicate`` consecutive
+    ranks (one node's ranks under torchrun when replicate = nodes); dims ("replicate", "shard")."""
+    shard = check_replicate(replicate, world_size)
+    return init_device_mesh(device_type, (replicate, shard), mesh_dim_names=("replicate", "shard"))
+
+
+def setup(device: str | None = None, timeout_minutes: float = DEFAULT_TIMEOUT_MINUTES, replicate: int = 1) -> Dist:
     """Initialise from torchrun's environment; a plain process gets a single-rank ``Dist``.
-    ``timeout_minutes``: the process group's timeout (every collective and barrier)."""
+    ``timeout_minutes``: the process group's timeout (every collective and barrier). ``replicate``:
+    the hybrid-sharding degree, which must divide the world size (> 1: the 2-D mesh is built here)."""
     if not (isinstance(timeout_minutes, (int, float)) and 0 < timeout_minutes < float("inf")):
         raise ValueError(f"dist.timeout_minutes must be a finite number > 0, got {timeout_minutes!r}")
     world = int(os.environ.get("WORLD_SIZE", "1"))
+    check_replicate(replicate, world)  # before any process group exists: every rank refuses alike
     rank, local = int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0"))
     use_cuda = torch.cuda.is_available() if device is None else device.startswith("cuda")
     if use_cuda and not torch.cuda.is_available():
@@ -69,7 +94,8 @@ def setup(device: str | None = None, timeout_minutes: float = DEFAULT_TIMEOUT_MI
     if world > 1 and not dist.is_initialized():
         dist.init_process_group("nccl" if use_cuda else "gloo", timeout=datetime.timedelta(minutes=timeout_minutes),
                                 device_id=dev if use_cuda else None)
-    return Dist(rank, world, local, dev)
+    mesh = hybrid_mesh(dev.type, world, replicate) if replicate > 1 else None
+    return Dist(rank, world, local, dev, replicate, mesh)
 
 
 def teardown() -> None:
@@ -85,11 +111,14 @@ def fsdp_units(model: torch.nn.Module) -> list:
 
 
 def shard_model(model: torch.nn.Module, *, param_dtype: torch.dtype | None = None, reshard_after_forward=True,
-                device: torch.device | str | None = None):
-    """FSDP2 per decoder block + root; returns the (same, now sharded) model. ``device``: the
-    run's device, whose type sets the mesh (FSDP's default mesh takes the accelerator's type, so
-    a gloo/CPU run on a machine with a GPU would otherwise get a CUDA mesh); None: FSDP's default."""
-    mesh = None if device is None else init_device_mesh(torch.device(device).type, (dist.get_world_size(),))
+                device: torch.device | str | None = None, mesh: DeviceMesh | None = None):
+    """FSDP2 per decoder block + root; returns the (same, now sharded) model. ``mesh``: a 2-D
+    (replicate, shard) mesh (``Dist.mesh``) shards inside each group and replicates across them
+    (HSDP); None: one flat mesh over the world, of ``device``'s type (FSDP's default mesh takes the
+    accelerator's type, so a gloo/CPU run on a machine with a GPU would otherwise get a CUDA mesh),
+    or FSDP's default when ``device`` is None too."""
+    if mesh is None and device is not None:
+        mesh = init_device_mesh(torch.device(device).type, (dist.get_world_size(),))
     mp = MixedPrecisionPolicy(param_dtype=param_dtype, reduce_dtype=torch.float32 if param_dtype else None)
     for layer in model.layers:
         fully_shard(layer, mesh=mesh, mp_policy=mp, reshard_after_forward=reshard_after_forward)
@@ -125,6 +154,7 @@ def gather_for_inference(model: torch.nn.Module, copy: torch.nn.Module) -> None:
 
 
 def all_reduce_sum(x: torch.Tensor, d: Dist) -> torch.Tensor:
+    """Sum over every rank (the default group: the data-parallel ranks in any layout, flat or hybrid)."""
     if d.enabled:
         dist.all_reduce(x, op=dist.ReduceOp.SUM)
     return x
@@ -132,13 +162,18 @@ def all_reduce_sum(x: torch.Tensor, d: Dist) -> torch.Tensor:
 
 @torch.no_grad()
 def clip_grad_norm(params, max_norm: float | None, d: Dist) -> float:
-    """Global L2 norm of the gradients (over shards and ranks); clips in place when max_norm."""
+    """Global L2 norm of the gradients (over shards and ranks); clips in place when max_norm. Under
+    hybrid sharding the replicas hold the same shards, so the squares are summed over one shard group."""
     grads = [p.grad for p in params if p.grad is not None]
     local = [g.to_local() if hasattr(g, "to_local") else g for g in grads]
     sq = torch.zeros((), dtype=torch.float32, device=local[0].device if local else "cpu")
     for g in local:
         sq += g.detach().float().pow(2).sum()
-    norm = all_reduce_sum(sq, d).sqrt()
+    if d.mesh is not None:
+        dist.all_reduce(sq, op=dist.ReduceOp.SUM, group=d.mesh.get_group("shard"))
+    else:
+        all_reduce_sum(sq, d)
+    norm = sq.sqrt()
     if max_norm is not None:
         coef = torch.clamp(max_norm / (norm + 1e-6), max=1.0)
         for g in local:

@@ -4,6 +4,7 @@ a GPU, so a user can check a run before booking a node (``train.py ... --dry-run
 ``estimate(cfg, world_size=..., device=...)`` returns the plan: parameter counts, the FSDP2 layout
 (one unit per decoder block, then the root) and one named line per tensor the run holds, in bytes
 and with the phases it is live in; a phase's total is the sum of its lines, the peak the largest.
+Sharded states divide by the shard group (world / ``dist.replicate``), not the world.
 What a method contributes comes from its ``distill.training.methods`` entry. ``dry_run`` prints it.
 The lines, their formulas and the measured constants (``ACTIVATION_BYTES``, each method's
 ``loss_buffers``; ``measure_activations``) are in docs/memory_plan.md.
@@ -21,14 +22,15 @@ import torch
 from distill.qwen3.model import CausalLM, Qwen3Config
 from distill.training.config import RunConfig
 from distill.training.data import collate
+from distill.training.distributed import check_replicate
 from distill.training.methods import Method, method
 from distill.training.presets import MODEL_PRESETS, model_preset
 from distill.training.run_setup import compute_dtype
 from losses.fused import default_chunk_size
 from rollout import cache_bucket, resolve_cuda_graph
 
-__all__ = ["model_config", "fsdp_layout", "estimate", "dry_run", "measure_activations", "weight_cast", "PHASES",
-           "ACTIVATION_BYTES", "CUDA_CONTEXT_GIB"]
+__all__ = ["model_config", "fsdp_layout", "launch_layout", "estimate", "dry_run", "measure_activations",
+           "weight_cast", "PHASES", "ACTIVATION_BYTES", "CUDA_CONTEXT_GIB"]
 
 GIB = 1024 ** 3
 
@@ -101,6 +103,7 @@ class _Plan:
     regime: str
     e: int  # bytes of the compute dtype: gathered units, inference copies, teacher, KV cache
     W: int
+    S: int  # the shard group: W / dist.replicate ranks hold one copy of the sharded states
     micro: int
     accum: int
     prompt_tokens: int
@@ -132,6 +135,7 @@ class _Plan:
 
 
 def _plan(cfg: RunConfig, world_size: int, prompt_tokens: int, dev: torch.device, vocab_size: int | None) -> _Plan:
+    shard = check_replicate(cfg.dist.replicate, world_size)
     m = method(cfg.method)
     teacher_cfg = model_config(cfg.model.teacher) if m.needs_teacher and cfg.model.teacher else None
     student_cfg = model_config(cfg.model.student, teacher_cfg.vocab_size if teacher_cfg is not None else vocab_size)
@@ -147,8 +151,8 @@ def _plan(cfg: RunConfig, world_size: int, prompt_tokens: int, dev: torch.device
     sampled = prompt_tokens + cfg.sampling.max_new_tokens  # P + M slots of a generate call
     graphs = resolve_cuda_graph(cfg.sampling.cuda_graph, dev)
     slots, kv_phases = (cache_bucket(sampled), _STEP) if graphs else (sampled, ("generate",))
-    return _Plan(cfg=cfg, m=m, dev=dev, regime=regime, e=4 if regime == "fp32" else 2, W=world_size, micro=micro,
-                 accum=accum, prompt_tokens=prompt_tokens, seq_train=seq_train, tokens=micro * seq_train,
+    return _Plan(cfg=cfg, m=m, dev=dev, regime=regime, e=4 if regime == "fp32" else 2, W=world_size, S=shard,
+                 micro=micro, accum=accum, prompt_tokens=prompt_tokens, seq_train=seq_train, tokens=micro * seq_train,
                  supervised=micro * (new_tokens if cfg.train.completion_only_loss else seq - 1),
                  student_cfg=student_cfg, teacher_cfg=teacher_cfg, units=fsdp_layout(student_cfg), slots=slots,
                  kv_phases=kv_phases)
@@ -156,12 +160,12 @@ def _plan(cfg: RunConfig, world_size: int, prompt_tokens: int, dev: torch.device
 
 def _student_lines(p: _Plan) -> int:
     """The student, its optimizer, activations and loss; returns the loss's chunk rows."""
-    cfg, e, W, fsdp, n_student = p.cfg, p.e, p.W, p.fsdp, p.n_student
+    cfg, e, S, fsdp, n_student = p.cfg, p.e, p.S, p.fsdp, p.n_student
     blocks = sorted((n for _, n in p.units[:-1]), reverse=True)
     root = p.units[-1][1]
     h, L, V = p.student_cfg.hidden_size, p.student_cfg.num_hidden_layers, p.student_cfg.vocab_size
-    p.add("student_master_adam", 12 * n_student / W, _STEP)
-    p.add("student_grads_fp32", 4 * n_student / W,
+    p.add("student_master_adam", 12 * n_student / S, _STEP)
+    p.add("student_grads_fp32", 4 * n_student / S,
           ("optimizer",) + _FB if (not fsdp and p.accum > 1) else ("optimizer",))
     if fsdp and p.accum > 1:
         p.add("student_accumulated_grads_fp32", 4 * n_student, _FB)
@@ -183,10 +187,10 @@ def _student_lines(p: _Plan) -> int:
     p.add("loss_gradients", 2 * (p.micro * p.seq_train * h + V * h) * e, ("backward",))
     # setup: fully_shard moves each unit onto the device as it shards it (one unit's full fp32
     # weights at a time); one process moves the whole student
-    p.add("student_load_fp32", 4 * (n_student / W + max(root, blocks[0] if blocks else 0)) if fsdp else 4 * n_student,
+    p.add("student_load_fp32", 4 * (n_student / S + max(root, blocks[0] if blocks else 0)) if fsdp else 4 * n_student,
           ("load_student",))
     largest_param = max(q.numel() for q in _meta_model(p.student_cfg).parameters())
-    p.add("optimizer_temporaries", 4 * n_student / W if p.dev.type == "cuda" else 2 * 4 * largest_param,
+    p.add("optimizer_temporaries", 4 * n_student / S if p.dev.type == "cuda" else 2 * 4 * largest_param,
           ("optimizer",))
     return chunk
 
@@ -216,7 +220,7 @@ def _teacher_lines(p: _Plan) -> int | None:
     t_units = fsdp_layout(t)
     n_teacher = sum(n for _, n in t_units)
     t_fsdp = p.cfg.model.teacher_fsdp and p.fsdp
-    p.add("teacher_bf16", e * n_teacher / (p.W if t_fsdp else 1), ("load_teacher", "load_student") + _STEP)
+    p.add("teacher_bf16", e * n_teacher / (p.S if t_fsdp else 1), ("load_teacher", "load_student") + _STEP)
     if t_fsdp:  # loaded on the CPU, sharded onto the device one unit at a time
         p.add("teacher_load_unit_bf16", e * max(n for _, n in t_units), ("load_teacher",))
         p.add("teacher_root_unit_gathered_bf16", e * t_units[-1][1], _STEP)
@@ -242,11 +246,27 @@ def _phase_totals(lines: list[tuple[str, float, tuple[str, ...]]]) -> dict[str, 
     return {p: sum(b for k, b, _ in lines if k in live[p]) / GIB for p in kept}
 
 
+def launch_layout(world_size: int | None = None, nnodes: int = 1, nproc_per_node: int | None = None) -> tuple[int, int]:
+    """(world size, nodes) of ``train.py --dry-run``'s flags: ``--world-size`` alone is one node of
+    that many GPUs; ``--nnodes N --nproc-per-node P`` is N x P (P default 8); both must agree."""
+    if nnodes < 1 or (nproc_per_node is not None and nproc_per_node < 1) or (world_size is not None and world_size < 1):
+        raise ValueError(f"--world-size, --nnodes and --nproc-per-node must be >= 1, got {world_size}, {nnodes}, "
+                         f"{nproc_per_node}")
+    if world_size is None:
+        return nnodes * (nproc_per_node or 8), nnodes
+    if world_size % nnodes or (nproc_per_node is not None and world_size != nnodes * nproc_per_node):
+        raise ValueError(f"--world-size {world_size} is not --nnodes {nnodes} x --nproc-per-node "
+                         f"{nproc_per_node or 'P'}")
+    return world_size, nnodes
+
+
 def estimate(cfg: RunConfig, *, world_size: int = 8, prompt_tokens: int = 1024, device: str = "cuda",
              vocab_size: int | None = None) -> dict:
     """The memory plan (docs/memory_plan.md) for ``world_size`` processes on ``device`` ("cuda": the
-    GPU plan; "cpu": the same run on CPUs, fp32), as GiB figures per line and phase. ``vocab_size``:
-    a preset student's vocabulary when no teacher sets it (an SFT run's own BPE; default: Qwen3's)."""
+    GPU plan; "cpu": the same run on CPUs, fp32), as GiB figures per line and phase, the sharded
+    states over world / ``cfg.dist.replicate`` ranks (a ValueError when it does not divide).
+    ``vocab_size``: a preset student's vocabulary when no teacher sets it (an SFT run's own BPE;
+    default: Qwen3's)."""
     if world_size < 1:
         raise ValueError(f"world_size must be >= 1, got {world_size}")
     p = _plan(cfg, world_size, prompt_tokens, torch.device(device), vocab_size)
@@ -258,7 +278,8 @@ def estimate(cfg: RunConfig, *, world_size: int = 8, prompt_tokens: int = 1024, 
     phase_gib = _phase_totals(p.lines)
     peak = max(phase_gib, key=phase_gib.get)
     return {
-        "method": cfg.method, "world_size": world_size, "device": p.dev.type, "precision": p.regime,
+        "method": cfg.method, "world_size": world_size, "replicate": cfg.dist.replicate, "shard_group": p.S,
+        "device": p.dev.type, "precision": p.regime,
         "micro_batch": p.micro, "grad_accum": p.accum, "tokens_per_micro_batch": p.tokens,
         "supervised_rows": p.supervised, "chunk_rows": chunk, "student_params": p.n_student,
         "teacher_params": n_teacher, "fsdp_units": len(p.units),
@@ -267,22 +288,41 @@ def estimate(cfg: RunConfig, *, world_size: int = 8, prompt_tokens: int = 1024, 
     }
 
 
-def dry_run(cfg: RunConfig, *, world_size: int = 8, prompt_tokens: int = 1024, print_fn=print) -> dict:
-    """Print the parameter counts, FSDP layout and memory plan of ``cfg``; return the dict."""
+def _sharding_line(world_size: int, nnodes: int, replicate: int) -> str:
+    """Where the shard groups (consecutive ranks: one node's under torchrun) lie."""
+    shard, per_node = world_size // replicate, world_size // nnodes
+    if world_size == 1:
+        return "sharding: none (one process)"
+    kind = (f"flat FSDP over all {world_size} ranks" if replicate == 1 else
+            f"hybrid: {replicate} replicas x shard groups of {shard} rank(s) (dist.replicate={replicate})")
+    if nnodes == 1:
+        return f"sharding: {kind}"
+    if per_node % shard == 0:
+        return f"sharding: {kind}; each shard group inside one node, the gradient all-reduce across nodes"
+    return (f"sharding: {kind}; a shard group spans {-(-shard // per_node)} nodes, so the per-layer all-gathers "
+            f"cross the inter-node links (dist.replicate={nnodes} keeps them inside a node)")
+
+
+def dry_run(cfg: RunConfig, *, world_size: int = 8, nnodes: int = 1, prompt_tokens: int = 1024,
+            print_fn=print) -> dict:
+    """Print the parameter counts, FSDP layout and memory plan of ``cfg`` on ``world_size`` GPUs over
+    ``nnodes`` nodes (``dist.replicate`` sets the shard group); return the dict."""
     est = estimate(cfg, world_size=world_size, prompt_tokens=prompt_tokens)
-    p = print_fn
-    p(f"dry run: method {est['method']}, {world_size} GPU(s) ({est['precision']}), micro-batch {est['micro_batch']} x "
+    shard, p = est["shard_group"], print_fn
+    gpus = f"{nnodes} node(s) x {world_size // nnodes} = {world_size} GPU(s)" if nnodes > 1 else f"{world_size} GPU(s)"
+    p(f"dry run: method {est['method']}, {gpus} ({est['precision']}), micro-batch {est['micro_batch']} x "
       f"accumulation {est['grad_accum']} per rank, {est['tokens_per_micro_batch']} tokens per micro-batch "
       f"({prompt_tokens}-token prompts)")
+    p(_sharding_line(world_size, nnodes, cfg.dist.replicate))
     p(f"student {cfg.model.student}: {est['student_params'] / 1e6:,.1f} M parameters")
     if est["teacher_params"] is not None:
-        where = "sharded" if cfg.model.teacher_fsdp and world_size > 1 else "replicated"
+        where = f"sharded over {shard} rank(s)" if cfg.model.teacher_fsdp and world_size > 1 else "replicated"
         p(f"teacher {cfg.model.teacher}: {est['teacher_params'] / 1e6:,.1f} M parameters ({where}, bf16, frozen)")
     p("FSDP2 units of the student (fully_shard per block, then the root):")
     units = est["layout"]
     shown = units if len(units) <= 6 else units[:2] + [("...", None)] + units[-2:]
     for name, n in shown:
-        p(f"  {name:<44s}" + ("" if n is None else f" {n / 1e6:10.2f} M  ({n / world_size / 1e6:.2f} M per rank)"))
+        p(f"  {name:<44s}" + ("" if n is None else f" {n / 1e6:10.2f} M  ({n / shard / 1e6:.2f} M per rank)"))
     p("per-GPU memory plan (GiB; each line with the phases it is live in, docs/memory_plan.md):")
     for k, v in est["memory_gib"].items():
         phases = est["phases"][k]

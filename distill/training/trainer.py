@@ -5,9 +5,11 @@ resumed state), then runs each optimizer step as ``train_step``: plan the batch 
 by the method's rule) -> ``rollout_phase`` -> ``micro_batches`` and ``normalisation`` ->
 ``loss_and_backward`` (teacher scoring, student forward, the method's fused loss, backward) ->
 ``optimizer_step`` (finite loss and gradient norm, else ``NonFiniteError`` before anything is
-applied) -> ``log_step`` and ``save_checkpoints``. Results do not depend on the world size or the
-micro-batching (the global token normalisation, per-row rollout seeds). The phases and the
-deliberate deviations from TRL are in docs/training.md; the losses in docs/method.md.
+applied) -> ``log_step`` and ``save_checkpoints``; a preemption signal ends the run at the next step
+boundary, with a resumable checkpoint (``Preempted``, distill.training.preemption). Results do not
+depend on the world size or the micro-batching (the global token normalisation, per-row rollout
+seeds). The phases and the deliberate deviations from TRL are in docs/training.md; the losses in
+docs/method.md.
 """
 from __future__ import annotations
 
@@ -43,8 +45,10 @@ from distill.training.checkpoint import (
     write_run_config,
 )
 from distill.training.config import RunConfig, config_diff, format_config
+from distill.training.curves import open_curves
 from distill.training.data import Example, collate, load_examples
 from distill.training.methods import LossInputs, Method, method
+from distill.training.preemption import Preempted, PreemptionWatch, ignore_signals, resume_line
 from distill.training.presets import model_preset
 from distill.training.run_dir import (
     check_data_fingerprint,
@@ -144,6 +148,7 @@ class Run:
     log: object
     save_dtype: torch.dtype  # of the checkpoints' model.safetensors (checkpoint.dtype)
     lock: object = None  # rank 0: the run directory's DirectoryLock (run_dir), held until ``train`` ends
+    curves: object = None  # rank 0 with train.tensorboard: the TensorBoard writer (distill.training.curves)
 
 
 def _sync(device) -> float:
@@ -237,7 +242,7 @@ def _shard(model: CausalLM, d: dd.Dist, **options) -> CausalLM:
     mesh's device (the rank's GPU under nccl) as it shards them, so the GPU holds the rank's shards
     plus one unit's full weights at a time, never the whole model (``.to(device)`` before sharding
     would). The RoPE frequencies are then computed on the device, as ``.to(device)`` does."""
-    dd.shard_model(model, device=d.device, **options)
+    dd.shard_model(model, device=d.device, mesh=d.mesh, **options)
     model.inv_freq = model._inv_freq(d.device)
     return model
 
@@ -247,7 +252,8 @@ def setup(cfg: RunConfig, *, resume: str | None = None, overwrite: bool = False,
     """The run directory, tokenizer, models, data, optimizer and (with ``resume``) the restored state."""
     cfg.validate_for_training()
     m = method(cfg.method)
-    d = dd.setup(None if cfg.model.device == "auto" else cfg.model.device, timeout_minutes=cfg.dist.timeout_minutes)
+    d = dd.setup(None if cfg.model.device == "auto" else cfg.model.device, timeout_minutes=cfg.dist.timeout_minutes,
+                 replicate=cfg.dist.replicate)
     dtype = compute_dtype(cfg, d.device)
     if cfg.train.overlap_teacher_prompts and m.needs_teacher:
         why = ([f"the run's device is {d.device}"] if d.device.type != "cpu" else []) + (
@@ -516,6 +522,8 @@ def log_step(run: Run, rec: dict, bar, t_run: float) -> None:
         return
     with open(run.metrics_path, "a") as f:
         f.write(json.dumps(rec) + "\n")
+    if run.curves is not None:
+        run.curves.add(rec)
     done = rec["step"]
     if done % run.cfg.log.every_steps and done != run.total:
         return
@@ -531,28 +539,31 @@ def log_step(run: Run, rec: dict, bar, t_run: float) -> None:
         bar.write(msg)
 
 
-def save_checkpoints(run: Run, done: int, log) -> None:
+def save_checkpoints(run: Run, done: int, log, preempted: bool = False) -> list[str]:
     """``epoch_<k>`` at an epoch's end, ``step_<n>`` every ``checkpoint.every_steps`` and at the end
     (every rank: each writes its own shards; the model is written once, a second name of the same
-    step is hard links to the first; distill.training.checkpoint)."""
+    step is hard links to the first; distill.training.checkpoint). ``preempted``: the names of this
+    step, ``step_<n>`` if it has none, always with the resume state. Returns the paths written."""
     cfg, d, per_epoch = run.cfg, run.d, run.batcher.steps_per_epoch
     names = []
     if cfg.checkpoint.each_epoch and done % per_epoch == 0:
         names.append(f"epoch_{done // per_epoch}")
     if cfg.checkpoint.every_steps and done % cfg.checkpoint.every_steps == 0:
         names.append(f"step_{done}")
-    if done == run.total and not names:
+    if (done == run.total or preempted) and not names:
         names.append(f"step_{done}")  # a run that ends mid-epoch still leaves its final state
     if not names:
-        return
+        return []
     paths = [os.path.join(cfg.out, name) for name in names]
     save_training_checkpoint(paths, model=run.student, optim=run.optim, sched=run.sched, d=d,
                              model_config=run.student.config, tokenizer=run.tokenizer, run_config=cfg, step=done,
-                             epoch=done / per_epoch, dtype=run.save_dtype, save_state=cfg.checkpoint.save_state,
+                             epoch=done / per_epoch, dtype=run.save_dtype,
+                             save_state=cfg.checkpoint.save_state or preempted,
                              data_fingerprint=run.fingerprint, base_generation=run.base_generation)
     for p in paths:
         log(f"saved {p}" + (f" (hard links to {paths[0]})" if p != paths[0] else ""))
     run.last_saved = paths[-1]
+    return paths
 
 
 def train_step(run: Run, step: int) -> dict:
@@ -588,7 +599,9 @@ def train(cfg: RunConfig, *, resume: str | None = None, overwrite: bool = False,
 
     ``resume``: a checkpoint, or a run directory (its latest checkpoint). ``overwrite``: start over
     in an ``out`` that holds a run, removing its checkpoints and metrics (logged; distill.training.run_dir).
-    ``allow_data_change``: resume although the training file's fingerprint changed."""
+    ``allow_data_change``: resume although the training file's fingerprint changed. A signal of
+    ``train.preempt_signals`` raises ``distill.training.preemption.Preempted`` (a SystemExit, status 75)
+    after the step in flight and its resumable checkpoint."""
     run = setup(cfg, resume=resume, overwrite=overwrite, allow_data_change=allow_data_change)
     try:
         return _train_loop(run)
@@ -605,22 +618,47 @@ def _train_loop(run: Run) -> list[dict]:
                dynamic_ncols=True)
     log = (bar.write if not bar.disable else print) if run.d.is_main else (lambda *_: None)
     history, t_run = [], time.perf_counter()
-    for step in range(run.start, run.total):
-        rec = train_step(run, step)
-        history.append(rec)
-        bar.update(1)
-        log_step(run, rec, bar, t_run)
-        save_checkpoints(run, rec["step"], log)
-    bar.close()
+    run.curves = open_curves(cfg.out, run.start, log) if cfg.train.tensorboard and run.d.is_main else None
+    try:
+        with PreemptionWatch(cfg.train.preempt_signals, log) as watch:
+            for step in range(run.start, run.total):
+                rec = train_step(run, step)
+                history.append(rec)
+                bar.update(1)
+                log_step(run, rec, bar, t_run)
+                saved = save_checkpoints(run, rec["step"], log)
+                # a signal during the step or its checkpoint write: every rank stops here, after the same step
+                signal_name = watch.agreed(run.d) if rec["step"] < run.total else None
+                if signal_name is not None:
+                    _stop_preempted(run, rec["step"], signal_name, saved if cfg.checkpoint.save_state else [], log)
+            if watch.received:
+                log(f"{watch.received} arrived during the last step: the run is complete")
+    finally:
+        bar.close()
+        if run.curves is not None:
+            run.curves.close()
     return history
+
+
+def _stop_preempted(run: Run, done: int, signal_name: str, saved: list[str], log) -> None:
+    """Raise ``Preempted`` after step ``done``; first a resumable checkpoint of it unless ``saved``
+    (the checkpoints this step wrote with their resume state) holds one."""
+    if not saved:
+        saved = save_checkpoints(run, done, log, preempted=True)
+    log(resume_line(signal_name, done, run.total, saved[-1], run.cfg.out))
+    raise Preempted(signal_name, done, saved[-1])
 
 
 def main_entry(cfg: RunConfig, resume: str | None = None, **options) -> list[dict]:
     """``train`` then tear the process group down (what train.py calls). On an error the run's
-    frames are cleared first, so that ``teardown`` can free its FSDP modules before the group."""
+    frames are cleared first, so that ``teardown`` can free its FSDP modules before the group.
+    After ``Preempted`` (exit status ``EXIT_PREEMPTED``) the preemption signals are ignored while
+    the process ends."""
     try:
         return train(cfg, resume=resume, **options)
     except BaseException as e:
+        if isinstance(e, Preempted):  # exits with EXIT_PREEMPTED; a further signal must not kill the teardown
+            ignore_signals(cfg.train.preempt_signals)
         traceback.clear_frames(e.__traceback__)
         raise
     finally:
