@@ -130,9 +130,7 @@ class _Speculation:
         logp = self.target_logp(logits)  # (B, V)
         tok = logp.argmax(-1) if self.sampling is None else _draw(logp, self.gens)
         self.passes += 1
-        self.judged = False  # the first token is the target's alone
-        self.commit(tok[:, None], logp.gather(-1, tok[:, None]), torch.zeros_like(self.n_out))
-        self.judged = True
+        self.commit(tok[:, None], logp.gather(-1, tok[:, None]), torch.zeros_like(self.n_out), judged=False)
         return tok
 
     def propose(self, pending: torch.Tensor):
@@ -176,11 +174,12 @@ class _Speculation:
         residual = torch.where(mass > 0, residual / mass.clamp(min=1e-30), p_n.exp())  # p == q: any draw is p's
         return n, _draw(residual.log(), self.gens), logp
 
-    def commit(self, tokens: torch.Tensor, logps: torch.Tensor, drafted: torch.Tensor) -> None:
+    def commit(self, tokens: torch.Tensor, logps: torch.Tensor, drafted: torch.Tensor, judged: bool = True) -> None:
         """Append row b's first ``drafted[b] + 1`` tokens of ``tokens`` (B, t) (their target
         log-probs (B, t)): the accepted draft tokens and the target's own, cut at the first EOS and
         at max_new_tokens; rows already done take nothing. The draft tokens the target judged
-        before the row's end count as proposed, those it accepted as accepted."""
+        before the row's end count as proposed (``judged``: this round's proposals were judged; the
+        prefill's token is the target's alone), those it accepted as accepted."""
         for b in torch.nonzero(~self.done).flatten().tolist():
             row, start = tokens[b, :int(drafted[b]) + 1].tolist(), int(self.n_out[b])
             take = min(len(row), self.M - start)
@@ -193,7 +192,7 @@ class _Speculation:
             self.out_lp[b, start:start + take] = logps[b, :take]
             self.n_out[b] += take
             self.accepted[b] += min(int(drafted[b]), take)
-            self.proposed[b] += min(self.k, take) if self.judged else 0
+            self.proposed[b] += min(self.k, take) if judged else 0
             self.done[b] = bool(self.finished[b]) or int(self.n_out[b]) == self.M
 
     def round(self, pending: torch.Tensor) -> torch.Tensor:
@@ -207,10 +206,8 @@ class _Speculation:
         self.passes += active.long()
         committed = torch.cat([props, nxt[:, None]], 1)  # (B, k+1): y_1..y_k with the next token at n
         committed.scatter_(1, n[:, None], nxt[:, None])
-        lps = torch.cat([logp[:, :-1].gather(-1, props[..., None])[..., 0], logp[:, -1:, 0]], 1)  # (B, k+1)
-        lps.scatter_(1, n[:, None], logp.gather(1, n[:, None, None].expand(-1, 1, logp.shape[-1]))[:, 0]
-                     .gather(-1, nxt[:, None]))
-        self.commit(committed, lps, n)
+        # logp[:, j] is the target's distribution of the token at j (y_{j+1}, or the next token at n)
+        self.commit(committed, logp.gather(-1, committed[..., None])[..., 0], n)
         kept = int(n[active].max()) + 1 if bool(active.any()) else 1
         # (B, kept): pending, y_1..y_n stay keys of a running row; a row that was done keeps nothing
         keep = (torch.arange(kept, device=self.device)[None] <= n[:, None]) & active[:, None]

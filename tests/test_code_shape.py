@@ -14,8 +14,9 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 MAX_FUNCTION_LINES = 80
 MAX_MODULE_DOCSTRING_LINES = 25
-# What a function may import when it runs: heavy or optional packages that most callers never need.
-LATE_IMPORTS = {"matplotlib", "tqdm", "transformers"}
+# What a function may import when it runs: heavy or optional packages that most callers never need
+# (a dotted name covers its submodules).
+LATE_IMPORTS = {"matplotlib", "tqdm", "transformers", "torch.utils.tensorboard"}
 
 
 def _files() -> list[Path]:
@@ -44,9 +45,9 @@ def late_imports(path: Path, allowed: set[str] = LATE_IMPORTS) -> list[str]:
             continue
         for node in ast.walk(fn):
             names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
-                [node.module or "."] if isinstance(node, ast.ImportFrom) else []
+                [f"{node.module or '.'}.{a.name}" for a in node.names] if isinstance(node, ast.ImportFrom) else []
             for name in names:
-                if name.split(".")[0] not in allowed:
+                if not any(name == a or name.startswith(a + ".") for a in allowed):
                     bad.append(f"{rel}:{node.lineno} {fn.name}: imports {name}")
     return sorted(set(bad))
 

@@ -33,8 +33,8 @@ from planning_eval.loaders import load_predictions
 from planning_eval.metrics import score
 
 __all__ = ["rel", "checkpoints", "train_config", "make_data", "make_tokenizer", "random_init", "train_run", "sweep",
-           "choose", "CHECKPOINT_RULE", "filled_l2", "best_learning_rate", "test_rows", "BASELINE_ROWS",
-           "baseline_metrics", "baseline_rows", "drive_rows", "FIGURE_EPISODES"]
+           "choose", "CHECKPOINT_RULE", "filled_reference", "filled_l2", "best_learning_rate", "test_rows",
+           "BASELINE_ROWS", "baseline_metrics", "baseline_rows", "drive_rows", "FIGURE_EPISODES"]
 
 FIGURE_EPISODES = 4  # the closed-loop episodes a stage keeps for the report's figure
 
@@ -114,7 +114,7 @@ def train_run(recipe: Recipe, out: Path, method: str, run: str, student: str, te
 
 def sweep(recipe: Recipe, out: Path, name: str, run: str, log) -> dict:
     """Every checkpoint of the run ``out/run`` on val; the table and the chosen one."""
-    rows = []
+    rows, reference = [], filled_reference(out / "data", "val", recipe.val_limit)  # read once per sweep
     for ckpt in checkpoints(out / run):
         dest = out / "eval" / "val" / name / ckpt.name
         if (dest / "metrics.json").is_file():
@@ -124,7 +124,7 @@ def sweep(recipe: Recipe, out: Path, name: str, run: str, log) -> dict:
             m = evaluate_checkpoint(ckpt, out / "data", "val", dest, max_new_tokens=recipe.max_new_tokens,
                                     batch_size=recipe.eval_batch_size, limit=recipe.val_limit, progress=False)
         l2 = (m["stp3"]["l2"] or {}).get("avg")
-        filled = filled_l2(out / "data", "val", dest / "pred.pkl", recipe.val_limit)
+        filled = filled_l2(out / "data", "val", dest / "pred.pkl", recipe.val_limit, reference=reference)
         rows.append({"checkpoint": rel(out, ckpt), "name": ckpt.name, "stp3_l2_avg": l2,
                      "format_error_rate": m["format_error_rate"], "filled_stp3_l2_avg": filled})
         log(f"  {name} {ckpt.name}: ST-P3 avg L2 {l2 if l2 is None else round(l2, 3)}, "
@@ -139,14 +139,21 @@ CHECKPOINT_RULE = ("the lowest ST-P3 average L2 on val over every frame, an unpa
                    "constant-velocity plan (what a planner falls back to); on a tie the later checkpoint")
 
 
-def filled_l2(data: Path, split: str, pred_file: Path, limit: int | None = None) -> float:
-    """ST-P3 average L2 of a checkpoint's predictions on every frame of ``split`` (the first ``limit``),
-    a frame it did not parse scored as the constant-velocity plan."""
+def filled_reference(data: Path, split: str, limit: int | None = None) -> tuple:
+    """What ``filled_l2`` scores against, for every checkpoint of a sweep: (the first ``limit``
+    tokens of ``split``, their constant-velocity plans, their ground truth)."""
     tokens = [r["token"] for r in load_messages(layout.split_file(data, split))][:limit]
     fallback = baselines.predict("constant_velocity", load_info(layout.info_file(data)), tokens)
+    return tokens, fallback, load_ground_truth(layout.gt_dir(data, split, must_exist=True), tokens=tokens)
+
+
+def filled_l2(data: Path, split: str, pred_file: Path, limit: int | None = None, *, reference=None) -> float:
+    """ST-P3 average L2 of a checkpoint's predictions on every frame of ``split`` (the first ``limit``),
+    a frame it did not parse scored as the constant-velocity plan. ``reference``: a
+    ``filled_reference`` of the same arguments, read once for many checkpoints."""
+    tokens, fallback, gt = reference if reference is not None else filled_reference(data, split, limit)
     parsed = load_predictions(pred_file)
     preds = {t: parsed.get(t, fallback[t]) for t in tokens}
-    gt = load_ground_truth(layout.gt_dir(data, split, must_exist=True), tokens=tokens)
     return float(score(preds, gt, tokens=tokens)["stp3"]["l2"]["avg"])
 
 

@@ -23,7 +23,8 @@ import json
 import os
 from typing import Any
 
-__all__ = ["Qwen3Config", "HF_REQUIRED", "HF_DEFAULTS", "MODEL_TYPES", "read_config_json", "refuse_auto_map"]
+__all__ = ["Qwen3Config", "HF_REQUIRED", "HF_DEFAULTS", "MODEL_TYPES", "read_config_json", "read_json_object",
+           "refuse_auto_map"]
 
 MODEL_TYPES = ("qwen3",)  # the HF model_type values whose math distill.qwen3.model implements
 
@@ -167,6 +168,19 @@ class Qwen3Config:
         return dict(sorted(d.items()))
 
 
+def read_json_object(fn: str | os.PathLike) -> dict:
+    """The JSON object in the file ``fn``; ValueError naming the file when it is not valid JSON
+    (or not text) or holds something other than an object."""
+    try:
+        with open(fn) as f:
+            d = json.load(f)
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"{fn} is not valid JSON: {e}") from None
+    if not isinstance(d, dict):
+        raise ValueError(f"{fn} must hold a JSON object, got {type(d).__name__}")
+    return d
+
+
 def _config_path(path: str | os.PathLike) -> str:
     path = os.fspath(path)
     return os.path.join(path, "config.json") if os.path.isdir(path) else path
@@ -198,13 +212,7 @@ def read_config_json(path: str | os.PathLike) -> dict[str, Any]:
     path = _config_path(path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"config file not found: {path}")
-    with open(path) as f:
-        try:
-            d = json.load(f)
-        except json.JSONDecodeError as e:
-            raise ValueError(f"{path} is not valid JSON: {e}") from None
-    if not isinstance(d, dict):
-        raise ValueError(f"{path}: config must be a JSON object, got {type(d).__name__}")
+    d = read_json_object(path)
     _check_model_type(d, path)
     refuse_auto_map(d, path)
     return d

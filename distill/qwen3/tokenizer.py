@@ -27,7 +27,7 @@ from typing import Iterable
 from tokenizers import Regex, Tokenizer, decoders, models, normalizers, pre_tokenizers, trainers
 
 from distill.qwen3.chat import CHAT_TEMPLATES, ChatTemplateError, set_chat_template, template_kind
-from distill.qwen3.config import read_config_json, refuse_auto_map
+from distill.qwen3.config import read_config_json, read_json_object, refuse_auto_map
 
 __all__ = ["SPECIAL_TOKENS", "train_tokenizer", "save_tokenizer", "load_tokenizer",
            "model_vocab_size",
@@ -143,14 +143,7 @@ def _check_tokenizer_dir(path: str) -> None:
         read_config_json(path)  # model_type qwen3, no auto_map
     config = os.path.join(path, "tokenizer_config.json")
     if os.path.isfile(config):
-        with open(config) as f:
-            try:
-                d = json.load(f)
-            except json.JSONDecodeError as e:
-                raise ValueError(f"{config} is not valid JSON: {e}") from None
-        if not isinstance(d, dict):
-            raise ValueError(f"{config}: must be a JSON object, got {type(d).__name__}")
-        refuse_auto_map(d, config)
+        refuse_auto_map(read_json_object(config), config)
 
 
 def _token_id(tokenizer, token: str) -> int | None:

@@ -30,7 +30,7 @@ import torch
 import torch.distributed.checkpoint as dcp
 
 from distill.qwen3 import hf_io
-from distill.qwen3.config import Qwen3Config
+from distill.qwen3.config import Qwen3Config, read_json_object
 from distill.qwen3.tokenizer import eos_token_ids, pad_token_id, save_tokenizer
 from distill.training import distributed as dd
 from distill.training import safe_dcp
@@ -83,16 +83,7 @@ def generation_config(tokenizer, sampling=None, base: dict | None = None) -> dic
 def read_generation_config(model_dir: str | os.PathLike) -> dict | None:
     """A model directory's generation_config.json as a dict (None when it has none)."""
     fn = os.path.join(os.fspath(model_dir), GENERATION_CONFIG_FILE)
-    if not os.path.isfile(fn):
-        return None
-    with open(fn) as f:
-        try:
-            d = json.load(f)
-        except json.JSONDecodeError as e:
-            raise ValueError(f"{fn} is not valid JSON: {e}") from None
-    if not isinstance(d, dict):
-        raise ValueError(f"{fn} must hold a JSON object, got {type(d).__name__}")
-    return d
+    return read_json_object(fn) if os.path.isfile(fn) else None
 
 
 def export_dtype(choice: str, source: str) -> torch.dtype:
@@ -390,13 +381,7 @@ def read_checkpoint_info(path: str | os.PathLike) -> dict | None:
     fn = os.path.join(os.fspath(path), INFO_FILE)
     if not os.path.isfile(fn):
         return None
-    try:
-        with open(fn) as f:
-            info = json.load(f)
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ValueError(f"{fn} is not valid JSON: {e}") from None
-    if not isinstance(info, dict):
-        raise ValueError(f"{fn} must hold a JSON object, got {type(info).__name__}")
+    info = read_json_object(fn)
     for key in ("layout", "step", "resume"):
         if key not in info:
             raise ValueError(f"{fn} lacks the field {key!r}")

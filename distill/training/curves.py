@@ -13,7 +13,6 @@ Contract:
 """
 from __future__ import annotations
 
-import importlib
 import os
 
 __all__ = ["Curves", "open_curves", "TB_DIR"]
@@ -42,7 +41,7 @@ def open_curves(out: str, start: int, log=print) -> Curves | None:
     when the tensorboard package is missing."""
     try:
         # imported here: the package is an optional extra, and importing it costs about a second
-        tb = importlib.import_module("torch.utils.tensorboard")
+        from torch.utils import tensorboard as tb
     except ImportError as e:
         log(f"train.tensorboard=true, but TensorBoard is not available ({e}): no curves are written, the run "
             "goes on (pip install 'drive-distill[tensorboard]'); metrics.jsonl has every step")
