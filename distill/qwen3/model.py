@@ -88,19 +88,35 @@ class Attention(nn.Module):
         self.q_norm = RMSNorm(self.head_dim, cfg.rms_norm_eps)
         self.k_norm = RMSNorm(self.head_dim, cfg.rms_norm_eps)
 
-    def forward(self, x, cos, sin, mask, cache=None):
+    def project(self, x, cos, sin, scratch=None):
+        """x (B, T, H) -> rotated q (B, Hq, T, D), rotated k and v (B, Hkv, T, D)."""
         B, T, _ = x.shape
-        scratch = getattr(cache, "scratch", None)
         q, k, v = (_decode_linear(self.q_proj, x, scratch), _decode_linear(self.k_proj, x, scratch),
                    _decode_linear(self.v_proj, x, scratch))
         q = self.q_norm(q.view(B, T, self.n_heads, self.head_dim)).transpose(1, 2)  # (B, Hq, T, D)
         k = self.k_norm(k.view(B, T, self.n_kv, self.head_dim)).transpose(1, 2)  # (B, Hkv, T, D)
         v = v.reshape(B, T, self.n_kv, self.head_dim).transpose(1, 2)  # (B, Hkv, T, D)
-        q = q * cos + _rotate_half(q) * sin
-        k = k * cos + _rotate_half(k) * sin
+        return q * cos + _rotate_half(q) * sin, k * cos + _rotate_half(k) * sin, v
+
+    def forward(self, x, cos, sin, mask, cache=None):
+        T = x.shape[1]
+        scratch = getattr(cache, "scratch", None)
+        q, k, v = self.project(x, cos, sin, scratch)
         if cache is not None:
             k, v, mask = cache.update(self.layer_idx, k, v)  # (B, Hkv, S, D), mask (B, 1, T, S)
         return _decode_linear(self.o_proj, self._attend(q, k, v, mask, mask is None, T), scratch)
+
+    def forward_shared(self, xp, xs, rope_p, rope_s, mask_s):
+        """Attention of a shared prefix xp (1, P, H) and the rows' suffixes xs (B, S, H): the prefix
+        attends causally to itself, each suffix to the whole prefix (its keys computed once) and
+        causally to itself (``mask_s`` (1, 1, S, P + S)). Returns both outputs."""
+        qp, kp, vp = self.project(xp, *rope_p)
+        qs, ks, vs = self.project(xs, *rope_s)
+        B, P, S = xs.shape[0], xp.shape[1], xs.shape[1]
+        k = torch.cat([kp.expand(B, -1, -1, -1), ks], dim=2)  # (B, Hkv, P + S, D)
+        v = torch.cat([vp.expand(B, -1, -1, -1), vs], dim=2)
+        return self.o_proj(self._attend(qp, kp, vp, None, True, P)), self.o_proj(self._attend(qs, k, v, mask_s,
+                                                                                              False, S))
 
     def _attend(self, q, k, v, mask, is_causal: bool, T: int) -> torch.Tensor:
         """SDPA of q (B, Hq, T, D) over k, v (B, Hkv, S, D) -> (B, T, Hq * D)."""
@@ -146,12 +162,23 @@ class DecoderLayer(nn.Module):
         self.input_layernorm = RMSNorm(cfg.hidden_size, cfg.rms_norm_eps)
         self.post_attention_layernorm = RMSNorm(cfg.hidden_size, cfg.rms_norm_eps)
 
-    def forward(self, x, cos, sin, mask, cache=None):
+    def forward(self, x, cos, sin, mask, cache=None, prefix=None):
+        """x (B, T, H) at rotary cos/sin; ``prefix``: (xp, cos_p, sin_p) of a prefix that every row of
+        x follows (``mask`` then (1, 1, T, P + T)): returns the prefix's and the rows' outputs."""
+        if prefix is not None:
+            return self._forward_shared(prefix[0], x, prefix[1:], (cos, sin), mask)
         scratch = getattr(cache, "scratch", None)
         if _fast_cached(x, scratch, cache):
             return self._forward_cached_cpu(x, cos, sin, cache, scratch)
         x = x + self.self_attn(self.input_layernorm(x), cos, sin, mask, cache)
         return x + self.mlp(self.post_attention_layernorm(x), scratch)
+
+    def _forward_shared(self, xp, xs, rope_p, rope_s, mask_s):
+        """The block over a shared prefix xp (1, P, H) and the rows' suffixes xs (B, S, H)."""
+        yp, ys = self.self_attn.forward_shared(self.input_layernorm(xp), self.input_layernorm(xs), rope_p, rope_s,
+                                               mask_s)
+        xp, xs = xp + yp, xs + ys
+        return xp + self.mlp(self.post_attention_layernorm(xp)), xs + self.mlp(self.post_attention_layernorm(xs))
 
     def _fused_weights(self) -> tuple:
         """The fused path's weights, derived once per rollout (kept in the cache's scratch): q, k, v
@@ -308,19 +335,45 @@ class CausalLM(nn.Module):
                 x = layer(x, cos, sin, mask, cache)
         return self.norm(x)
 
+    def _run_shared(self, input_ids: torch.Tensor, position_ids: torch.Tensor, P: int) -> torch.Tensor:
+        """The layers over rows whose first P tokens agree: the prefix once, each row's rest against
+        its keys. The same outputs as the rows in full (float rounding aside), in B * (T - P) + P tokens."""
+        B, T = input_ids.shape
+        S = T - P
+        xp, xs = self.embed_tokens(input_ids[:1, :P]), self.embed_tokens(input_ids[:, P:])  # (1, P, H), (B, S, H)
+        cos_p, sin_p = self._rope(position_ids[:1, :P], xp.dtype)
+        cos_s, sin_s = self._rope(position_ids[:, P:], xs.dtype)
+        idx = torch.arange(S, device=input_ids.device)
+        mask = torch.cat([torch.ones(S, P, dtype=torch.bool, device=input_ids.device), idx[None, :] <= idx[:, None]],
+                         dim=1)[None, None]  # (1, 1, S, P + S): the whole prefix, then causal
+        for layer in self.layers:
+            if self.gradient_checkpointing and self.training and torch.is_grad_enabled():
+                xp, xs = checkpoint(layer, xs, cos_s, sin_s, mask, None, (xp, cos_p, sin_p), use_reentrant=False)
+            else:
+                xp, xs = layer(xs, cos_s, sin_s, mask, None, (xp, cos_p, sin_p))
+        return torch.cat([self.norm(xp).expand(B, -1, -1), self.norm(xs)], dim=1)
+
     def hidden_states(self, input_ids: torch.Tensor, attention_mask: torch.Tensor | None = None,
-                      position_ids: torch.Tensor | None = None) -> torch.Tensor:
-        """Final-norm hidden states (B, T, H) for input_ids (B, T); see the module docstring."""
+                      position_ids: torch.Tensor | None = None, *, share_prefix: bool = False) -> torch.Tensor:
+        """Final-norm hidden states (B, T, H) for input_ids (B, T); see the module docstring.
+        ``share_prefix``: rows right-padded (or not padded) whose first tokens agree (a shared system
+        prompt) compute that prefix once (``_run_shared``); positions must be the mask's."""
         self._check_ids(input_ids)
         B, T = input_ids.shape
-        mask = None
+        mask, positions_given = None, position_ids is not None
         if attention_mask is not None:
             if attention_mask.shape != (B, T):
                 raise ValueError(f"attention_mask must have shape {(B, T)}, got {tuple(attention_mask.shape)}")
             valid = attention_mask.bool()
             if position_ids is None:
                 position_ids = (valid.long().cumsum(-1) - 1).clamp(min=0)
-            if not bool((valid[:, 1:] & ~valid[:, :-1]).any()):
+            right_padded = not bool((valid[:, 1:] & ~valid[:, :-1]).any())
+            if right_padded and share_prefix and not positions_given and B > 1:
+                same = ((input_ids == input_ids[:1]).all(0) & valid.all(0)).long().cumprod(0)  # (T,)
+                P = min(int(same.sum()), T - 1)
+                if P > 0:
+                    return self._run_shared(input_ids, position_ids, P)
+            if right_padded:
                 # Every row is a valid prefix (right padding or none): causal attention alone never
                 # lets a valid query see a pad key, so the fast is_causal kernel gives the same
                 # outputs at valid positions (pad positions are unspecified either way). An explicit

@@ -471,14 +471,14 @@ def loss_and_backward(run: Run, batches: list[MicroBatch], num_tokens, scale: fl
         h_t = w_t = None
         if teacher is not None:
             with torch.no_grad():
-                h_t = (teacher.hidden_states(b.tokens, b.attn) if scored is None
+                h_t = (teacher.hidden_states(b.tokens, b.attn, share_prefix=cfg.train.share_prefix) if scored is None
                        else teacher_prompts.hidden_states(teacher, scored[i], b.tokens, b.attn))[:, :-1]  # (B, T-1, K)
                 w_t = teacher.lm_head_weight  # (V, K)
         tt = _sync(d.device)
         t_teacher += tt - ts
         ctx = torch.autocast(d.device.type, dtype=run.dtype) if run.use_autocast else contextlib.nullcontext()
         with ctx:
-            h_s = student.hidden_states(b.tokens, b.attn)[:, :-1]  # (B, T-1, H)
+            h_s = student.hidden_states(b.tokens, b.attn, share_prefix=cfg.train.share_prefix)[:, :-1]  # (B, T-1, H)
         if run.use_autocast:  # the final norm returns fp32 under autocast; the loss upcasts its logits itself
             h_s = h_s.to(run.dtype)
         w_s = student.lm_head_weight.to(h_s.dtype)  # (V, H)
