@@ -2,7 +2,8 @@
 
     OMP_NUM_THREADS=2 python bench/teacher_probe.py --out DIR [--data DIR] [--numbers digits|decimal]
         [--epochs 6] [--lr 3e-3] [--model '{"num_hidden_layers": 6}'] [--train '{"weight_decay": 0.1}']
-        [--batch-size 8] [--num-train 2000] [--eval-epochs 3,6] [--seed 1]
+        [--batch-size 8] [--num-train 2000] [--eval-epochs 3,6] [--seed 1] [--init BASE_DIR]
+        [--preset tiny-student]
 
 The miniature is a real experiment only if its teacher beats the constant-velocity baseline.
 This runs the mini recipe's teacher stage by itself, with what is being varied as options: the
@@ -11,6 +12,9 @@ a BPE trained on it with the chosen number split (``distill.qwen3.tokenizer``), 
 preset with ``--model`` overrides, SFT with the mini recipe's training config
 (``distill.experiment.steps.train_config``: batch 8, length-grouped), then greedy evaluation of the chosen
 epochs' checkpoints on val (``distill.evaluation.evaluate``) next to constant velocity on the same frames.
+``--init`` starts from a model directory instead (a base model of ``distill.experiment.bases`` with its
+tokenizer; ``--numbers``, ``--vocab``, ``--model`` and ``--seed`` then do not apply); ``--preset`` probes
+another model preset from its random initialisation (e.g. ``tiny-student``).
 Prints a table and last one JSON line. Not a test: a learning experiment that takes minutes.
 """
 import argparse
@@ -39,6 +43,8 @@ def main(argv=None):
     p.add_argument("--eval-epochs", default=None, help="comma-separated epochs to score (default: all)")
     p.add_argument("--seed", type=int, default=1, help="model initialisation seed")
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--init", default=None, help="start from this model directory (with its tokenizer)")
+    p.add_argument("--preset", default=None, help="model preset (default: the mini recipe's teacher)")
 
     args = p.parse_args(argv)
 
@@ -48,7 +54,7 @@ def main(argv=None):
     from distill.experiment.recipes import RECIPES
     from distill.experiment.steps import baseline_metrics, checkpoints, train_config
     from distill.qwen3.model import CausalLM
-    from distill.qwen3.tokenizer import model_vocab_size, save_tokenizer
+    from distill.qwen3.tokenizer import load_tokenizer, model_vocab_size, save_tokenizer
     from distill.training.presets import model_preset
     from distill.training.trainer import train
     from planning_eval import synthetic
@@ -65,13 +71,17 @@ def main(argv=None):
     if args.data is None and not split_file(data, "val").is_file():
         synthetic.write_dataset(data, recipe.num_train, recipe.num_val, recipe.data_seed, num_test=recipe.num_test,
                                 max_objects=recipe.max_objects)
-    tok = _common.tokenizer_for(data, args.vocab or recipe.tokenizer_vocab, numbers=args.numbers)
-    shape = model_preset(recipe.teacher_model, model_vocab_size(tok))
-    shape = dataclasses.replace(shape, **json.loads(args.model))
-    model = CausalLM(shape, seed=args.seed)
-    init = os.path.join(out, "init")
-    model.save_pretrained(init)
-    save_tokenizer(tok, init)
+    if args.init:
+        init, model = os.path.abspath(args.init), CausalLM.from_pretrained(args.init)
+        tok = load_tokenizer(init)
+    else:
+        tok = _common.tokenizer_for(data, args.vocab or recipe.tokenizer_vocab, numbers=args.numbers)
+        shape = model_preset(args.preset or recipe.teacher_model, model_vocab_size(tok))
+        shape = dataclasses.replace(shape, **json.loads(args.model))
+        model = CausalLM(shape, seed=args.seed)
+        init = os.path.join(out, "init")
+        model.save_pretrained(init)
+        save_tokenizer(tok, init)
     epochs = args.epochs or recipe.teacher_epochs
     cfg = train_config(recipe, "sft", data=data, out=os.path.join(out, "teacher"), student=init, teacher=None,
                        epochs=epochs, lr=args.lr or recipe.teacher_lr, max_steps=None, max_examples=None,
@@ -107,7 +117,7 @@ def main(argv=None):
     for r in rows:
         print(f"| {r['name']} | {r['stp3']:.3f} | {r['uniad']:.3f} | "
               f"{' '.join(f'{x:.2f}' for x in r['l2_per_step'])} | {100 * r['format_error_rate']:.1f}% |")
-    print(json.dumps({"bench": "teacher_probe", "device": device, "numbers": args.numbers,
+    print(json.dumps({"bench": "teacher_probe", "device": device, "numbers": args.numbers, "init": args.init,
                       "batch_size": recipe.batch_size,
                       "lr": cfg.train.lr,
                       "model": json.loads(args.model), "train": json.loads(args.train),

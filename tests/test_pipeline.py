@@ -319,13 +319,13 @@ def test_workers_run_independent_stages_in_child_processes(tmp_path):
     recipe = dataclasses.replace(RECIPES["smoke"], student_init_steps=3, teacher_epochs=1)
     (tmp_path / "stages").mkdir()
     (tmp_path / "stages" / "recipe.json").write_text(json.dumps(dataclasses.asdict(recipe)))
-    wanted = ("data", "tokenizer", "teacher.t0", "student_init.s0", "student_init.s1")
+    wanted = ("data", "tokenizer", "bases", "teacher.t0", "student_init.s0", "student_init.s1")
     nodes = [n for n in stage_graph(recipe, tmp_path) if n.name in wanted]
     assert [n.name for n in nodes if n.solo] == ["teacher.t0"]
     logs = []
     results = runner.run_parallel(recipe, tmp_path, nodes, logs.append, workers=2, threads=2)
     assert set(results) == set(wanted)
-    assert {k: r["threads"] for k, r in results.items()} == {"data": 1, "tokenizer": 1, "teacher.t0": 2,
+    assert {k: r["threads"] for k, r in results.items()} == {"data": 1, "tokenizer": 1, "bases": 1, "teacher.t0": 2,
                                                               "student_init.s0": 1, "student_init.s1": 1}
 
     def at(event, stage):

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 
-from distill.experiment import drafts, steps
+from distill.experiment import bases, drafts, steps
 from distill.experiment.recipes import STUDENT_RUNS, Recipe, needs_teacher, split_name
 from distill.experiment.runner import Node
 
@@ -43,17 +43,35 @@ def _sweep_node(c: Context, train_stage: str, sweep_stage: str) -> Node:
                                                                    r[train_stage]["run"], c.log))
 
 
-# ---- data and tokenizer ----------------------------------------------------------------------------
+# ---- data, tokenizer and the models' starting points ------------------------------------------------
 def _data_stages(c: Context) -> list[Node]:
-    return [Node("data", (), lambda r: steps.make_data(c.recipe, c.out)),
-            Node("tokenizer", ("data",), lambda r: steps.make_tokenizer(c.recipe, c.out))]
+    nodes = [Node("data", (), lambda r: steps.make_data(c.recipe, c.out)),
+             Node("tokenizer", ("data",), lambda r: steps.make_tokenizer(c.recipe, c.out))]
+    if c.recipe.base_steps:
+        nodes.append(Node("bases", ("tokenizer",), lambda r: bases.make_bases(c.recipe, c.out, c.log)))
+    return nodes
+
+
+def _init_deps(c: Context) -> tuple[str, ...]:
+    return ("bases",) if c.recipe.base_steps else ("tokenizer",)
+
+
+def _init(c: Context, role: str, seed: int) -> str:
+    """Where a ``role`` (teacher / student) run of ``seed`` starts: the recipe's base model (every seed
+    alike), or with ``base_steps`` 0 the seed's random initialisation."""
+    rc = c.recipe
+    if rc.base_steps:
+        return str(c.out / "bases" / role)
+    preset, weights_seed = (rc.teacher_model, 1 + 1000 * seed) if role == "teacher" else (rc.student_model,
+                                                                                          2 + 1000 * seed)
+    return steps.random_init(c.out, role, preset, weights_seed, f"{role[0]}{seed}")
 
 
 # ---- teachers ----------------------------------------------------------------------------------
 def _teacher(c: Context, t: int, r: dict) -> dict:
     rc = c.recipe
-    init = steps.random_init(c.out, "teacher", rc.teacher_model, 1 + 1000 * t, f"t{t}")
-    return steps.train_run(rc, c.out, "sft", f"teacher/t{t}", init, None, rc.teacher_epochs, rc.teacher_lr, seed=t,
+    return steps.train_run(rc, c.out, "sft", f"teacher/t{t}", _init(c, "teacher", t), None, rc.teacher_epochs,
+                           rc.teacher_lr, seed=t,
                            group_by_length=rc.teacher_group_by_length)
 
 
@@ -61,7 +79,7 @@ def _teacher_stages(c: Context) -> list[Node]:
     nodes = []
     for t in c.recipe.teacher_seeds:
         # every distilled student waits for the first teacher: it trains alone, on all threads, under --workers
-        nodes.append(Node(f"teacher.t{t}", ("tokenizer",), partial(_teacher, c, t),
+        nodes.append(Node(f"teacher.t{t}", _init_deps(c), partial(_teacher, c, t),
                           solo=t == c.recipe.primary_teacher_seed))
         nodes.append(_sweep_node(c, f"teacher.t{t}", f"teacher_sweep.t{t}"))
     return nodes
@@ -70,8 +88,8 @@ def _teacher_stages(c: Context) -> list[Node]:
 # ---- students ----------------------------------------------------------------------------------
 def _student_init(c: Context, s: int, r: dict) -> dict:
     rc = c.recipe
-    init = steps.random_init(c.out, "student", rc.student_model, 2 + 1000 * s, f"s{s}")
-    return steps.train_run(rc, c.out, "sft", f"student_init/s{s}", init, None, 1, rc.student_init_lr, seed=s,
+    return steps.train_run(rc, c.out, "sft", f"student_init/s{s}", _init(c, "student", s), None, 1,
+                           rc.student_init_lr, seed=s,
                            max_steps=rc.student_init_steps)
 
 
@@ -79,7 +97,7 @@ def _student(c: Context, row: str, s: int, lr: float, run: str, r: dict) -> dict
     """The student run of ``row`` for seed ``s`` at learning rate ``lr``, from the seed's warm-up."""
     rc = c.recipe
     teacher = c.best(r, c.teacher_sweep) if needs_teacher(row) else None
-    return steps.train_run(rc, c.out, STUDENT_RUNS[row], run, c.warm_start(r, s), teacher, rc.student_epochs, lr,
+    return steps.train_run(rc, c.out, STUDENT_RUNS[row], run, c.warm_start(r, s), teacher, rc.student_budget, lr,
                            seed=s, max_examples=rc.student_train_examples)
 
 
@@ -90,7 +108,7 @@ def _student_deps(c: Context, row: str, s: int) -> tuple[str, ...]:
 def _student_stages(c: Context) -> list[Node]:
     nodes = []
     for s in c.recipe.student_seeds:
-        nodes.append(Node(f"student_init.s{s}", ("tokenizer",), partial(_student_init, c, s)))
+        nodes.append(Node(f"student_init.s{s}", _init_deps(c), partial(_student_init, c, s)))
         for row in STUDENT_RUNS:
             train = partial(_student, c, row, s, c.recipe.student_lr, f"{row}/s{s}")
             nodes.append(Node(f"{row}.s{s}", _student_deps(c, row, s), train))
@@ -147,10 +165,10 @@ def _draft_stages(c: Context) -> list[Node]:
 
 # ---- controls (first student seed) -------------------------------------------------------------
 def _sft_long(c: Context, s: int, r: dict) -> dict:
-    """SFT for the teacher's budget: its examples, epochs and learning rate, from a random student."""
+    """SFT for the teacher's budget: its examples, epochs and learning rate, from the student's start."""
     rc = c.recipe
-    init = steps.random_init(c.out, "student", rc.student_model, 2 + 1000 * s, f"s{s}")
-    return steps.train_run(rc, c.out, "sft", f"sft_long/s{s}", init, None, rc.teacher_epochs, rc.teacher_lr,
+    return steps.train_run(rc, c.out, "sft", f"sft_long/s{s}", _init(c, "student", s), None, rc.teacher_epochs,
+                           rc.teacher_lr,
                            seed=s, group_by_length=rc.teacher_group_by_length)
 
 
@@ -162,7 +180,7 @@ def _gkd_long(c: Context, s: int, r: dict) -> dict:
 
 
 def _capacity_stages(c: Context, s: int) -> list[Node]:
-    return [Node(f"sft_long.s{s}", ("tokenizer",), partial(_sft_long, c, s)),
+    return [Node(f"sft_long.s{s}", _init_deps(c), partial(_sft_long, c, s)),
             _sweep_node(c, f"sft_long.s{s}", f"sft_long_sweep.s{s}"),
             Node(f"gkd_long.s{s}", (f"student_init.s{s}", c.teacher_sweep), partial(_gkd_long, c, s)),
             _sweep_node(c, f"gkd_long.s{s}", f"gkd_long_sweep.s{s}")]

@@ -49,13 +49,22 @@ class Recipe:
     # how the BPE cuts numbers (distill.qwen3.tokenizer): "decimal" gives each two-decimal fraction one token. With
     # Qwen's one-digit pieces the tiny teacher never learnt the tenths of a waypoint (BENCHMARKS.md, teacher probe)
     tokenizer_numbers: str = "decimal"
+    tokenizer_corpus: int = 0  # numeracy exercises (distill.experiment.numeracy) in the tokenizer's text, beside train
     chat_template: str = "qwen3_nothink"  # the paper's (distill.qwen3.chat); every stage renders with it
     # normalisation of the gkd and rl losses (train.loss_norm; the SFT stages keep "global")
     distill_loss_norm: str = "global"
+    # the base models (distill.experiment.bases): base_steps of the numeracy corpus; 0: random initialisations
+    base_steps: int = 0
+    base_batch_size: int = 8
+    base_seq_len: int = 512
+    base_lr: float = 3e-3
+    base_corpus_seed: int = 0
+    base_dir: str | None = None  # committed bases, copied when their record agrees with the run
     teacher_model: str = "tiny-teacher"
     student_model: str = "tiny-student"
     batch_size: int = 8
     micro_batch_size: int = 8
+    share_prefix: bool = True  # train.share_prefix: each micro-batch's system prompt computed once
     # teacher SFT in batches of similar length (less padding, faster steps); the short student runs keep
     # shuffled batches: with grouped batches every student of one mini run was worse
     teacher_group_by_length: bool = True
@@ -63,7 +72,7 @@ class Recipe:
     teacher_lr: float = 3e-3
     student_init_steps: int = 400
     student_init_lr: float = 3e-3
-    student_epochs: int = 2
+    student_epochs: int | None = None  # None: the teacher's (the paper trains teacher and students alike)
     student_lr: float = 1e-3
     student_train_examples: int | None = None  # a student epoch passes over the first N (None: all)
     max_new_tokens: int = 192  # rollouts and evaluation (answers are ~100-170 tokens)
@@ -95,15 +104,22 @@ class Recipe:
             raise ValueError(f"Recipe.lr_sweep: learning rates > 0 other than student_lr, got {self.lr_sweep!r}")
 
     @property
+    def student_budget(self) -> int:
+        """The epochs of each student run (``student_epochs``, by default the teacher's)."""
+        return self.teacher_epochs if self.student_epochs is None else self.student_epochs
+
+    @property
     def primary_teacher_seed(self) -> int:
         return self.teacher_seeds[0]
 
 
 RECIPES = {
-    "mini": Recipe(name="mini", num_train=2000, num_val=128, num_test=256, max_objects=12,
-                   teacher_epochs=6, student_init_steps=400, student_epochs=4, student_train_examples=500,
+    "mini": Recipe(name="mini", num_train=2000, num_val=128, num_test=256, max_objects=12, tokenizer_corpus=20_000,
+                   base_steps=3000, base_dir="docs/mini/bases",
+                   teacher_epochs=3, student_init_steps=400,
                    student_seeds=(0, 1, 2)),
     "smoke": Recipe(name="smoke", num_train=32, num_val=8, num_test=8, max_objects=4, tokenizer_vocab=512,
+                    tokenizer_corpus=200, base_steps=3, base_batch_size=2, base_seq_len=64,
                     batch_size=4, micro_batch_size=2, teacher_epochs=2, student_init_steps=2, student_epochs=2,
                     student_train_examples=8, max_new_tokens=24, eval_batch_size=8, student_seeds=(0, 1),
                     closed_loop_episodes=2, closed_loop_duration=2.0, capacity_control=True, lr_sweep=(3e-3,),
@@ -112,17 +128,19 @@ RECIPES = {
 
 # The recipe fields each stage's result depends on, by the stage's base name; the seed is in its name.
 _DATA = ("num_train", "num_val", "num_test", "data_seed", "max_objects")
-_TOKENIZER = _DATA + ("tokenizer_vocab", "tokenizer_numbers", "chat_template")
-_TRAINING = ("batch_size", "micro_batch_size", "seed", "max_new_tokens")
+_TOKENIZER = _DATA + ("tokenizer_vocab", "tokenizer_numbers", "tokenizer_corpus", "base_corpus_seed", "chat_template")
+_BASE_BUDGET = ("base_steps", "base_batch_size", "base_seq_len", "base_lr")
+_BASES = _TOKENIZER + ("teacher_model", "student_model") + _BASE_BUDGET
+_TRAINING = ("batch_size", "micro_batch_size", "share_prefix", "seed", "max_new_tokens") + _BASE_BUDGET
 _EVAL = ("max_new_tokens", "eval_batch_size", "val_limit")
 _TEACHER = _TOKENIZER + _TRAINING + ("teacher_model", "teacher_group_by_length", "teacher_epochs", "teacher_lr")
 _STUDENT_INIT = _TOKENIZER + _TRAINING + ("student_model", "student_init_steps", "student_init_lr")
-_SFT_STUDENT = _STUDENT_INIT + ("student_epochs", "student_lr", "student_train_examples")
+_SFT_STUDENT = _STUDENT_INIT + ("student_epochs", "teacher_epochs", "student_lr", "student_train_examples")
 _DISTILLED = _TEACHER + _EVAL + _SFT_STUDENT + ("distill_loss_norm", "primary_teacher_seed")
 _CLOSED = ("closed_loop_episodes", "closed_loop_duration", "closed_loop_replan_every", "closed_loop_seed")
 _SFT_LONG = _TEACHER + ("student_model",)
 STAGE_FIELDS = {
-    "data": _DATA, "tokenizer": _TOKENIZER, "teacher": _TEACHER, "teacher_sweep": _TEACHER + _EVAL,
+    "data": _DATA, "tokenizer": _TOKENIZER, "bases": _BASES, "teacher": _TEACHER, "teacher_sweep": _TEACHER + _EVAL,
     "student_init": _STUDENT_INIT, "gkd": _DISTILLED, "gkd_sweep": _DISTILLED, "rl": _DISTILLED,
     "rl_sweep": _DISTILLED, "sft_student": _SFT_STUDENT, "sft_student_sweep": _SFT_STUDENT + _EVAL,
     "baselines": _DATA + ("floor_draws", "floor_k"), "test": _DISTILLED, "closed_loop": _DISTILLED + _CLOSED,
@@ -136,11 +154,13 @@ STAGE_FIELDS = {
 }
 # What the report and the later stages read of each stage family's result (a marker without them is refused)
 _TRAINED = ("run", "checkpoints", "method", "grad_clip")
-STAGE_RECORDS = {"data": ("dir",), "tokenizer": ("dir",), "test": ("rows", "predictions"), "drafts": ("rows",),
+STAGE_RECORDS = {"data": ("dir",), "tokenizer": ("dir",), "bases": ("dir", "models"), "test": ("rows", "predictions"),
+                 "drafts": ("rows",),
                  "closed_loop": ("rows", "shown"), "closed_loop_reference": ("rows", "shown"),
                  **{base: _TRAINED for base in ("teacher", "student_init", "gkd", "rl", "sft_student", "sft_long",
                                                 "gkd_long", "gkd_lr", "rl_lr", "sft_student_lr")}}
-STAGES = ("data", "tokenizer", "teacher", "teacher_sweep", "student_init", "gkd", "gkd_sweep", "rl", "rl_sweep",
+STAGES = ("data", "tokenizer", "bases", "teacher", "teacher_sweep", "student_init", "gkd", "gkd_sweep", "rl",
+          "rl_sweep",
           "sft_student", "sft_student_sweep", "baselines", "test", "closed_loop", "closed_loop_reference",
           "sft_long", "sft_long_sweep", "gkd_long", "gkd_long_sweep", "gkd_lr", "gkd_lr_sweep", "rl_lr", "rl_lr_sweep",
           "sft_student_lr", "sft_student_lr_sweep", "test_controls", "drafts", "report")  # base names, in order

@@ -44,6 +44,31 @@ __all__ = ["write_report", "machine_info"]
 _COVERS = ("a student seed: the student's random initialisation, its data order and its rollouts' sampling (warm-up "
            "and the three runs); a teacher seed: the teacher's initialisation and data order; the data, tokenizer "
            "and the teacher of the students are shared")
+_COVERS_BASES = ("a student seed: the student's data order and its rollouts' sampling (warm-up and the three runs); a "
+                 "teacher seed: the teacher's data order; the data, tokenizer, the two base models and the teacher "
+                 "of the students are shared")
+
+
+def covers(recipe) -> str:
+    """What a seed covers in ``recipe``'s runs."""
+    return _COVERS_BASES if recipe.base_steps else _COVERS
+
+
+def _start_line(recipe, results: dict) -> str:
+    """Where the models start and how long each trains."""
+    budget = (f"The teacher trains {recipe.teacher_epochs} epochs over the {recipe.num_train} training frames, and "
+              f"each student run {recipe.student_budget} epochs over "
+              + (f"the first {recipe.student_train_examples}" if recipe.student_train_examples else "the same")
+              + f" frames, after an SFT warm-up of {recipe.student_init_steps} steps.")
+    bases = results.get("bases")
+    if not recipe.base_steps or not bases:
+        return "Teacher and students start from random weights. " + budget
+    m = bases["models"]
+    where = f"copied from the committed `{recipe.base_dir}`" if bases.get("reused") else "trained in this run"
+    return (f"Teacher and students start from base models pretrained on a generic numeracy corpus "
+            f"(distill.experiment.bases; no driving text): {recipe.base_steps} steps of {recipe.base_batch_size} x "
+            f"{recipe.base_seq_len} tokens, final loss {m['teacher']['final_loss']:.3f} (teacher) and "
+            f"{m['student']['final_loss']:.3f} (student) nats per token; {where}. " + budget)
 
 
 def machine_info() -> dict:
@@ -134,7 +159,7 @@ def _report(out: Path, recipe, results: dict, wall_seconds: float | None) -> dic
     return {
         "recipe": dataclasses.asdict(recipe),
         "seeds": {"students": list(recipe.student_seeds), "teachers": list(recipe.teacher_seeds),
-                  "teacher_of_the_students": recipe.primary_teacher_seed, "covers": _COVERS},
+                  "teacher_of_the_students": recipe.primary_teacher_seed, "covers": covers(recipe)},
         "rows": rows, "aggregate": agg, "closed_loop": closed, "controls": controls, "drafts": drafts,
         "sweeps": sweeps, "findings": facts, "stage_seconds": {k: round(v["seconds"], 1) for k, v in results.items()},
         "wall_seconds": None if wall_seconds is None else round(wall_seconds, 1), "figures": made,
@@ -169,9 +194,12 @@ def _head(recipe, results: dict, report: dict) -> list[str]:
         f"(distill.qwen3.tokenizer). Chat template `{recipe.chat_template}` (distill.qwen3.chat); GKD and RL losses "
         f"normalised `{recipe.distill_loss_norm}` (train.loss_norm), the SFT stages `global`.",
         "",
+        _start_line(recipe, results),
+        "",
         f"Seeds: {n_s} student seed(s) {list(recipe.student_seeds)}, {n_t} teacher seed(s) "
         f"{list(recipe.teacher_seeds)}" + (" (the teacher row is a single seed)" if n_t == 1 else "")
-        + f". {_COVERS[0].upper() + _COVERS[1:]}. Cells: mean ± sample standard deviation over the seeds.",
+        + f". {covers(recipe)[0].upper() + covers(recipe)[1:]}. Cells: mean ± sample standard deviation over the "
+        "seeds.",
         "",
         _machine_line(report["machine"]),
         "",

@@ -19,6 +19,7 @@ import torch
 
 from distill.evaluation import closed_loop as model_loop
 from distill.evaluation.evaluate import evaluate_checkpoint
+from distill.experiment import numeracy
 from distill.experiment.recipes import Recipe
 from distill.qwen3.model import CausalLM, Qwen3Config
 from distill.qwen3.tokenizer import load_tokenizer, model_vocab_size, save_tokenizer, train_tokenizer
@@ -67,6 +68,7 @@ def train_config(recipe: Recipe, method: str, *, data: Path, out: Path, student:
                                  chat_template=recipe.chat_template),
         train=dataclasses.replace(cfg.train, lr=lr, epochs=epochs, max_steps=max_steps, batch_size=recipe.batch_size,
                                   micro_batch_size=recipe.micro_batch_size, warmup_steps=0,
+                                  share_prefix=recipe.share_prefix,
                                   loss_norm=recipe.distill_loss_norm if distilled else "global"),
         sampling=dataclasses.replace(cfg.sampling, max_new_tokens=recipe.max_new_tokens),
         log=dataclasses.replace(cfg.log, every_steps=10),
@@ -81,10 +83,12 @@ def make_data(recipe: Recipe, out: Path) -> dict:
 
 def make_tokenizer(recipe: Recipe, out: Path) -> dict:
     texts = [m["content"] for row in load_messages(layout.split_file(out / "data", "train")) for m in row["messages"]]
+    texts += numeracy.documents(recipe.base_corpus_seed, recipe.tokenizer_corpus)  # the bases' text: its words
     tok = train_tokenizer(texts, recipe.tokenizer_vocab, numbers=recipe.tokenizer_numbers,
                           chat_template=recipe.chat_template)
     save_tokenizer(tok, out / "tokenizer")
-    return {"size": len(tok), "numbers": recipe.tokenizer_numbers, "chat_template": recipe.chat_template,
+    return {"size": len(tok), "numbers": recipe.tokenizer_numbers, "corpus": recipe.tokenizer_corpus,
+            "chat_template": recipe.chat_template,
             "dir": "tokenizer"}
 
 
