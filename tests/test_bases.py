@@ -101,6 +101,9 @@ def test_committed_bases_are_reused_only_when_they_agree(smoke_bases, tmp_path):
     steps.make_data(recipe, run)
     steps.make_tokenizer(recipe, run)
     logs = []
+    tok = bases.make_tokenizer(dataclasses.replace(recipe, base_dir=str(committed)), run, log=logs.append)
+    assert tok["from"] == str(committed)  # the bases' own tokenizer, byte for byte
+    assert bases.digest(run / "tokenizer" / "tokenizer.json") == rec["tokenizer_sha256"]
     again = bases.make_bases(dataclasses.replace(recipe, base_dir=str(committed)), run, log=logs.append)
     assert again["reused"] == str(committed) and again["models"] == rec["models"], logs
     assert bases.digest(run / "bases" / "teacher" / "model.safetensors") == rec["models"]["teacher"]["sha256"]
@@ -114,3 +117,46 @@ def test_committed_bases_are_reused_only_when_they_agree(smoke_bases, tmp_path):
         f.write(b"\0\0\0\1")
     with pytest.raises(ValueError, match="student/model.safetensors does not match its digest"):
         bases.make_bases(dataclasses.replace(recipe, base_dir=str(committed)), run, log=logs.append)
+
+
+def test_the_committed_bases_agree_with_the_mini_recipe():
+    """``make mini`` copies the committed bases and their tokenizer rather than training them: the
+    record agrees with the recipe and every file with its digest."""
+    from distill.experiment import bases
+    from distill.experiment.recipes import RECIPES
+    from distill.qwen3.model import CausalLM
+    from distill.qwen3.tokenizer import load_tokenizer, model_vocab_size
+
+    recipe = RECIPES["mini"]
+    src = bases.committed(recipe)
+    assert src is not None, f"{recipe.base_dir}/bases.json does not agree with the mini recipe"
+    tok = load_tokenizer(src / "tokenizer")
+    for role, preset in (("teacher", recipe.teacher_model), ("student", recipe.student_model)):
+        with open(src / "bases.json") as f:
+            assert json.load(f)["models"][role]["preset"] == preset
+        model = CausalLM.from_pretrained(src / role)
+        assert model.config.vocab_size == model_vocab_size(tok)
+
+
+def test_an_exercise_splits_into_its_question_and_answer():
+    rng = random.Random(7)
+    for name in numeracy.SCORED:
+        for _ in range(50):
+            doc = numeracy.FAMILIES[name](rng)
+            q, a = numeracy.split_exercise(doc)
+            assert q + a == doc and a.startswith(" ") and re.search(_NUM, a), (name, doc)
+    q, a = numeracy.split_exercise("Compute 1.00 + 2.50. Result: 3.50")
+    assert (q, a) == ("Compute 1.00 + 2.50. Result:", " 3.50")
+
+
+def test_numeracy_score_of_a_random_model(smoke_bases):
+    from distill.experiment import bases
+    from distill.qwen3.model import CausalLM
+    from distill.qwen3.tokenizer import load_tokenizer
+
+    _, out, rec = smoke_bases
+    tok = load_tokenizer(out / "tokenizer")
+    model = CausalLM.from_pretrained(out / "bases" / "student")
+    score = bases.numeracy_score(model, tok, per_family=4)
+    assert set(score) == set(numeracy.SCORED) and all(0.0 <= v <= 1.0 for v in score.values())
+    assert set(rec["models"]["student"]["numeracy"]) == set(numeracy.SCORED)

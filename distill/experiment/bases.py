@@ -4,11 +4,14 @@ corpus (``distill.experiment.numeracy``), as the paper's models are pretrained b
 Contract: ``pretrain(preset, tokenizer, steps=..., ...)`` trains one base from its seeded random
 initialisation with the causal LM loss on every token of packed corpus text (exercises joined by the
 tokenizer's end-of-text token, ``seq_len`` tokens per row); ``make_bases(recipe, out, log)`` writes
-``out/bases/{teacher,student}`` (model directories with the run's tokenizer) and ``bases.json`` (the
-budget, the tokenizer's digest, the final losses, the seconds, each model's digest). Where the recipe
-names committed bases (``Recipe.base_dir``) whose record agrees with the run (the same tokenizer bytes
-and budget), they are copied instead of trained. ``python -m distill.experiment.bases --recipe mini
---out DIR`` trains them from nothing (the data and tokenizer stages included) and prints the record.
+``out/bases/{teacher,student,tokenizer}`` (model directories, and the tokenizer they were trained
+with) and ``bases.json`` (the recipe fields, the digests, the losses, the seconds, each base's
+``numeracy_score``: the share of fresh exercises per family it completes exactly).
+Where the recipe names committed bases (``Recipe.base_dir``) whose record agrees with it, the run
+takes their tokenizer (``make_tokenizer``: a base's tokenizer exists before the task) and copies
+them instead of training; a committed file that does not match its digest is refused.
+``python -m distill.experiment.bases --recipe mini --out DIR`` trains them from nothing (the data and
+tokenizer stages included) and prints the record.
 Why a corpus and what it holds: docs/mini/README.md, "Base models".
 """
 from __future__ import annotations
@@ -27,14 +30,16 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
+import rollout
 from distill.experiment import numeracy, steps
 from distill.experiment.recipes import RECIPES, STAGE_FIELDS, Recipe
 from distill.qwen3.model import CausalLM
-from distill.qwen3.tokenizer import load_tokenizer, model_vocab_size
+from distill.qwen3.tokenizer import load_tokenizer, model_vocab_size, pad_token_id
 from distill.training.checkpoint import save_checkpoint
 from distill.training.presets import model_preset
 
-__all__ = ["BASE_FIELDS", "pretrain", "packed_rows", "make_bases", "digest", "main"]
+__all__ = ["BASE_FIELDS", "pretrain", "packed_rows", "numeracy_score", "committed", "make_tokenizer", "make_bases",
+           "digest", "main"]
 
 BASE_FIELDS = STAGE_FIELDS["bases"]  # the recipe fields a base depends on, beside the tokenizer's bytes
 _ROLES = {"teacher": ("teacher_model", 1), "student": ("student_model", 2)}  # role -> (recipe field, init seed)
@@ -98,48 +103,89 @@ def pretrain(preset: str, tokenizer, *, steps: int, batch_size: int, seq_len: in
     return model, losses
 
 
-def _record(recipe: Recipe, tokenizer_dir: Path) -> dict:
-    return {"fields": {f: getattr(recipe, f) for f in BASE_FIELDS},
-            "tokenizer_sha256": digest(tokenizer_dir / "tokenizer.json")}
+@torch.no_grad()
+def numeracy_score(model, tokenizer, *, per_family: int = 50, seed: int = 10**6) -> dict[str, float]:
+    """The share of fresh exercises (``seed``: a stream the pretraining never drew) of each family of
+    ``numeracy.SCORED`` whose answer the model's greedy continuation of the question begins with."""
+    rng, pad, eot = random.Random(seed), pad_token_id(tokenizer), tokenizer.convert_tokens_to_ids("<|endoftext|>")
+    was_training = model.training
+    model.eval()
+    out = {}
+    for name in numeracy.SCORED:
+        pairs = [numeracy.split_exercise(numeracy.FAMILIES[name](rng)) for _ in range(per_family)]
+        prompts = tokenizer([q for q, _ in pairs], add_special_tokens=False)["input_ids"]
+        room = max(len(ids) for ids in tokenizer([a for _, a in pairs], add_special_tokens=False)["input_ids"]) + 2
+        ro = rollout.generate(model, prompts, max_new_tokens=room, temperature=0.0, eos_token_ids=(eot,),
+                              pad_token_id=pad)
+        said = [tokenizer.decode(ro.tokens[b][ro.completion_mask[b]].tolist()) for b in range(len(pairs))]
+        out[name] = sum(s.startswith(a) for s, (_, a) in zip(said, pairs)) / len(pairs)
+    model.train(was_training)
+    return out
 
 
-def _reusable(recipe: Recipe, tokenizer_dir: Path) -> Path | None:
-    """The committed bases of ``recipe.base_dir`` when their record agrees with this run, else None."""
-    if not recipe.base_dir:
+def _fields(recipe: Recipe) -> dict:
+    return {f: getattr(recipe, f) for f in BASE_FIELDS}
+
+
+def committed(recipe: Recipe) -> Path | None:
+    """The committed bases of ``recipe.base_dir`` (relative: to the repository's root) when their
+    record's fields agree with the recipe, else None; files that do not match their digests are refused."""
+    if not recipe.base_dir or not recipe.base_steps:
         return None
     src = Path(recipe.base_dir)
-    if not src.is_absolute():  # a recipe names it from the repository's root
+    if not src.is_absolute():
         src = Path(__file__).resolve().parents[2] / src
     if not (src / "bases.json").is_file():
         return None
     with open(src / "bases.json") as f:
         rec = json.load(f)
-    want = _record(recipe, tokenizer_dir)
-    if rec.get("fields") != want["fields"] or rec.get("tokenizer_sha256") != want["tokenizer_sha256"]:
+    if rec.get("fields") != _fields(recipe):
         return None
-    for role in _ROLES:
-        if digest(src / role / "model.safetensors") != rec["models"][role]["sha256"]:
-            raise ValueError(f"{src / role}/model.safetensors does not match its digest in {src}/bases.json")
+    files = {"tokenizer/tokenizer.json": rec["tokenizer_sha256"],
+             **{f"{role}/model.safetensors": rec["models"][role]["sha256"] for role in _ROLES}}
+    for name, sha in files.items():
+        if not (src / name).is_file() or digest(src / name) != sha:
+            raise ValueError(f"{src / name} does not match its digest in {src}/bases.json")
     return src
 
 
+def _copy_dir(src: Path, dest: Path) -> None:
+    tmp = dest.with_name(dest.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(src, tmp)
+    shutil.rmtree(dest, ignore_errors=True)
+    os.replace(tmp, dest)
+
+
+def make_tokenizer(recipe: Recipe, out: Path, log=print) -> dict:
+    """``out/tokenizer``: the committed bases' own tokenizer where they agree with the recipe (a base
+    model's tokenizer exists before the task), else one trained here (``steps.make_tokenizer``)."""
+    src = committed(recipe)
+    if src is None:
+        return steps.make_tokenizer(recipe, out)
+    _copy_dir(src / "tokenizer", out / "tokenizer")
+    log(f"  tokenizer: the committed bases' ({src})")
+    return {"size": len(load_tokenizer(out / "tokenizer")), "numbers": recipe.tokenizer_numbers,
+            "corpus": recipe.tokenizer_corpus, "chat_template": recipe.chat_template, "dir": "tokenizer",
+            "from": str(src)}
+
+
 def make_bases(recipe: Recipe, out: Path, log=print) -> dict:
-    """``out/bases``: the two base models (copied from ``recipe.base_dir`` where they agree, else trained)."""
+    """``out/bases``: the two base models and their tokenizer, copied from ``recipe.base_dir`` where
+    its record agrees with the recipe and the run's tokenizer, else trained."""
     dest, tok_dir = out / "bases", out / "tokenizer"
-    src = _reusable(recipe, tok_dir)
+    src, tok_sha = committed(recipe), digest(tok_dir / "tokenizer.json")
     if src is not None:
-        tmp = dest.with_name("bases.tmp")
-        shutil.rmtree(tmp, ignore_errors=True)
-        shutil.copytree(src, tmp)
-        shutil.rmtree(dest, ignore_errors=True)
-        os.replace(tmp, dest)
-        with open(dest / "bases.json") as f:
+        with open(src / "bases.json") as f:
             rec = json.load(f)
-        log(f"  bases: the committed ones of {src} (trained in {rec['seconds']:.0f} s)")
-        return {"dir": "bases", "reused": str(src), **rec}
+        if rec["tokenizer_sha256"] == tok_sha:
+            _copy_dir(src, dest)
+            log(f"  bases: the committed ones of {src} (trained in {rec['seconds']:.0f} s)")
+            return {"dir": "bases", "reused": str(src), **rec}
     if recipe.base_dir:
         log(f"  bases: {recipe.base_dir} does not agree with this run (budget or tokenizer); training them")
-    tok, rec, t0 = load_tokenizer(tok_dir), _record(recipe, tok_dir), time.perf_counter()
+    tok, t0 = load_tokenizer(tok_dir), time.perf_counter()
+    rec = {"fields": _fields(recipe), "tokenizer_sha256": tok_sha}
     rec["models"] = {}
     for role, (field, init_seed) in _ROLES.items():
         t = time.perf_counter()
@@ -151,7 +197,8 @@ def make_bases(recipe: Recipe, out: Path, log=print) -> dict:
         tail = losses[-min(100, len(losses)):]
         rec["models"][role] = {"preset": getattr(recipe, field), "sha256": digest(dest / role / "model.safetensors"),
                                "final_loss": sum(tail) / len(tail), "first_loss": losses[0],
-                               "seconds": time.perf_counter() - t}
+                               "seconds": time.perf_counter() - t, "numeracy": numeracy_score(model, tok)}
+    _copy_dir(tok_dir, dest / "tokenizer")
     rec["seconds"] = time.perf_counter() - t0
     rec["torch_threads"] = torch.get_num_threads()
     tmp = dest / "bases.json.tmp"

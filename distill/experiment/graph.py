@@ -46,7 +46,7 @@ def _sweep_node(c: Context, train_stage: str, sweep_stage: str) -> Node:
 # ---- data, tokenizer and the models' starting points ------------------------------------------------
 def _data_stages(c: Context) -> list[Node]:
     nodes = [Node("data", (), lambda r: steps.make_data(c.recipe, c.out)),
-             Node("tokenizer", ("data",), lambda r: steps.make_tokenizer(c.recipe, c.out))]
+             Node("tokenizer", ("data",), lambda r: bases.make_tokenizer(c.recipe, c.out, c.log))]
     if c.recipe.base_steps:
         nodes.append(Node("bases", ("tokenizer",), lambda r: bases.make_bases(c.recipe, c.out, c.log)))
     return nodes

@@ -8,13 +8,14 @@ decimals, a leading ``-`` when negative), as any text with such numbers would. T
 differences, small multiples and halves, comparisons and sorting, differences of a sequence,
 arithmetic progressions (a start and a step), sequences whose step grows by a constant, running
 totals, and progressions of pairs. ``document(rng)`` draws one exercise; ``documents(seed, n)`` a
-reproducible stream.
+reproducible stream; ``split_exercise(doc)`` its question and the answer that follows its last cue
+(what ``distill.experiment.bases.numeracy_score`` asks a model to complete).
 """
 from __future__ import annotations
 
 import random
 
-__all__ = ["FAMILIES", "document", "documents", "fmt"]
+__all__ = ["FAMILIES", "SCORED", "document", "documents", "fmt", "split_exercise"]
 
 _NAMES = ("alpha", "beta", "gamma", "delta", "sigma", "omega", "red", "blue", "green", "amber", "north", "south",
           "east", "west", "left", "right", "width", "height", "depth", "mass", "rate", "price", "cost", "weight",
@@ -137,6 +138,8 @@ def _running_total(rng):
 
 
 def _pair_progression(rng):
+    """Pairs that each add a step that changes by a constant: only the list states its numbers, so
+    the pattern is read off the first pairs and continued (``SCORED`` leaves it out)."""
     (a, b), (da, db) = (_num(rng, 2.0), _num(rng, 2.0)), (_num(rng, 1.0), _num(rng, 10.0))
     ga, gb = _num(rng, 0.1), _num(rng, 0.5)
     n = rng.randint(3, 7)
@@ -151,6 +154,7 @@ def _pair_progression(rng):
 FAMILIES = {"copy": _copy, "copy_pairs": _copy_pairs, "lookup": _lookup, "sum_diff": _sum_diff,
             "multiple": _multiple, "compare": _compare, "differences": _differences, "progression": _progression,
             "growing_step": _growing_step, "running_total": _running_total, "pair_progression": _pair_progression}
+SCORED = tuple(f for f in FAMILIES if f != "pair_progression")  # the families whose answer the question fixes
 _WEIGHTS = {"lookup": 3, "progression": 2, "growing_step": 2, "pair_progression": 2, "copy_pairs": 2}
 
 
@@ -165,3 +169,14 @@ def documents(seed: int, n: int) -> list[str]:
     """``n`` exercises, reproducible from ``seed``."""
     rng = random.Random(seed)
     return [document(rng) for _ in range(n)]
+
+
+_CUES = (": ", "= ", "? ", " is ", " are ", "-> ")
+
+
+def split_exercise(doc: str) -> tuple[str, str]:
+    """An exercise's question (up to its last cue) and its answer (the rest, from the cue's closing
+    space, which the tokenizer joins to a sign): the answer is determined by the question, so a model
+    that has learnt the arithmetic completes it."""
+    at = max(doc.rfind(c) + len(c) - 1 for c in _CUES if c in doc)  # the cue's closing space
+    return doc[:at], doc[at:]
