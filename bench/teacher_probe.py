@@ -3,7 +3,7 @@
     OMP_NUM_THREADS=2 python bench/teacher_probe.py --out DIR [--data DIR] [--numbers digits|decimal]
         [--epochs 6] [--lr 3e-3] [--model '{"num_hidden_layers": 6}'] [--train '{"weight_decay": 0.1}']
         [--batch-size 8] [--num-train 2000] [--eval-epochs 3,6] [--seed 1] [--init BASE_DIR]
-        [--preset tiny-student]
+        [--preset tiny-student] [--tokenizer DIR]
 
 The miniature is a real experiment only if its teacher beats the constant-velocity baseline.
 This runs the mini recipe's teacher stage by itself, with what is being varied as options: the
@@ -14,7 +14,8 @@ preset with ``--model`` overrides, SFT with the mini recipe's training config
 epochs' checkpoints on val (``distill.evaluation.evaluate``) next to constant velocity on the same frames.
 ``--init`` starts from a model directory instead (a base model of ``distill.experiment.bases`` with its
 tokenizer; ``--numbers``, ``--vocab``, ``--model`` and ``--seed`` then do not apply); ``--preset`` probes
-another model preset from its random initialisation (e.g. ``tiny-student``).
+another model preset from its random initialisation (e.g. ``tiny-student``); ``--tokenizer`` uses a
+tokenizer directory (e.g. the bases', ``docs/mini/bases/tokenizer``) instead of training one.
 Prints a table and last one JSON line. Not a test: a learning experiment that takes minutes.
 """
 import argparse
@@ -45,6 +46,7 @@ def main(argv=None):
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--init", default=None, help="start from this model directory (with its tokenizer)")
     p.add_argument("--preset", default=None, help="model preset (default: the mini recipe's teacher)")
+    p.add_argument("--tokenizer", default=None, help="a tokenizer directory instead of one trained on the data")
 
     args = p.parse_args(argv)
 
@@ -75,7 +77,8 @@ def main(argv=None):
         init, model = os.path.abspath(args.init), CausalLM.from_pretrained(args.init)
         tok = load_tokenizer(init)
     else:
-        tok = _common.tokenizer_for(data, args.vocab or recipe.tokenizer_vocab, numbers=args.numbers)
+        tok = (load_tokenizer(args.tokenizer) if args.tokenizer else
+               _common.tokenizer_for(data, args.vocab or recipe.tokenizer_vocab, numbers=args.numbers))
         shape = model_preset(args.preset or recipe.teacher_model, model_vocab_size(tok))
         shape = dataclasses.replace(shape, **json.loads(args.model))
         model = CausalLM(shape, seed=args.seed)

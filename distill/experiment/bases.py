@@ -167,7 +167,7 @@ def make_tokenizer(recipe: Recipe, out: Path, log=print) -> dict:
     log(f"  tokenizer: the committed bases' ({src})")
     return {"size": len(load_tokenizer(out / "tokenizer")), "numbers": recipe.tokenizer_numbers,
             "corpus": recipe.tokenizer_corpus, "chat_template": recipe.chat_template, "dir": "tokenizer",
-            "from": str(src)}
+            "from": recipe.base_dir}
 
 
 def make_bases(recipe: Recipe, out: Path, log=print) -> dict:
@@ -181,7 +181,7 @@ def make_bases(recipe: Recipe, out: Path, log=print) -> dict:
         if rec["tokenizer_sha256"] == tok_sha:
             _copy_dir(src, dest)
             log(f"  bases: the committed ones of {src} (trained in {rec['seconds']:.0f} s)")
-            return {"dir": "bases", "reused": str(src), **rec}
+            return {"dir": "bases", "reused": recipe.base_dir, **rec}
     if recipe.base_dir:
         log(f"  bases: {recipe.base_dir} does not agree with this run (budget or tokenizer); training them")
     tok, t0 = load_tokenizer(tok_dir), time.perf_counter()

@@ -116,7 +116,7 @@ class Recipe:
 RECIPES = {
     "mini": Recipe(name="mini", num_train=2000, num_val=128, num_test=256, max_objects=12, tokenizer_corpus=20_000,
                    base_steps=3000, base_dir="docs/mini/bases",
-                   teacher_epochs=3, student_init_steps=400,
+                   teacher_epochs=3, teacher_lr=1e-3, student_init_steps=400,
                    student_seeds=(0, 1, 2)),
     "smoke": Recipe(name="smoke", num_train=32, num_val=8, num_test=8, max_objects=4, tokenizer_vocab=512,
                     tokenizer_corpus=200, base_steps=3, base_batch_size=2, base_seq_len=64,
