@@ -117,6 +117,17 @@ def test_committed_bases_are_reused_only_when_they_agree(smoke_bases, tmp_path):
         f.write(b"\0\0\0\1")
     with pytest.raises(ValueError, match="student/model.safetensors does not match its digest"):
         bases.make_bases(dataclasses.replace(recipe, base_dir=str(committed)), run, log=logs.append)
+    # a record without its digests, or not JSON: refused, naming the file
+    rec_file = committed / "bases.json"
+    with open(rec_file) as f:
+        record = json.load(f)
+    del record["models"]
+    rec_file.write_text(json.dumps(record))
+    with pytest.raises(ValueError, match="bases.json has no digest"):
+        bases.committed(dataclasses.replace(recipe, base_dir=str(committed)))
+    rec_file.write_text("{not json")
+    with pytest.raises(ValueError, match="bases.json is not valid JSON"):
+        bases.committed(dataclasses.replace(recipe, base_dir=str(committed)))
 
 
 def test_the_committed_bases_agree_with_the_mini_recipe():

@@ -33,6 +33,7 @@ import torch.nn.functional as F
 import rollout
 from distill.experiment import numeracy, steps
 from distill.experiment.recipes import RECIPES, STAGE_FIELDS, Recipe
+from distill.qwen3.config import read_json_object
 from distill.qwen3.model import CausalLM
 from distill.qwen3.tokenizer import load_tokenizer, model_vocab_size, pad_token_id
 from distill.training.checkpoint import save_checkpoint
@@ -137,12 +138,15 @@ def committed(recipe: Recipe) -> Path | None:
         src = Path(__file__).resolve().parents[2] / src
     if not (src / "bases.json").is_file():
         return None
-    with open(src / "bases.json") as f:
-        rec = json.load(f)
+    rec = read_json_object(src / "bases.json")
     if rec.get("fields") != _fields(recipe):
         return None
-    files = {"tokenizer/tokenizer.json": rec["tokenizer_sha256"],
-             **{f"{role}/model.safetensors": rec["models"][role]["sha256"] for role in _ROLES}}
+    try:
+        files = {"tokenizer/tokenizer.json": rec["tokenizer_sha256"],
+                 **{f"{role}/model.safetensors": rec["models"][role]["sha256"] for role in _ROLES}}
+    except (KeyError, TypeError) as e:
+        raise ValueError(f"{src}/bases.json has no digest {e} (a record of distill.experiment.bases holds "
+                         "tokenizer_sha256 and models.<role>.sha256)") from None
     for name, sha in files.items():
         if not (src / name).is_file() or digest(src / name) != sha:
             raise ValueError(f"{src / name} does not match its digest in {src}/bases.json")
@@ -176,8 +180,7 @@ def make_bases(recipe: Recipe, out: Path, log=print) -> dict:
     dest, tok_dir = out / "bases", out / "tokenizer"
     src, tok_sha = committed(recipe), digest(tok_dir / "tokenizer.json")
     if src is not None:
-        with open(src / "bases.json") as f:
-            rec = json.load(f)
+        rec = read_json_object(src / "bases.json")
         if rec["tokenizer_sha256"] == tok_sha:
             _copy_dir(src, dest)
             log(f"  bases: the committed ones of {src} (trained in {rec['seconds']:.0f} s)")
