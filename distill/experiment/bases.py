@@ -169,9 +169,7 @@ def make_tokenizer(recipe: Recipe, out: Path, log=print) -> dict:
         return steps.make_tokenizer(recipe, out)
     _copy_dir(src / "tokenizer", out / "tokenizer")
     log(f"  tokenizer: the committed bases' ({src})")
-    return {"size": len(load_tokenizer(out / "tokenizer")), "numbers": recipe.tokenizer_numbers,
-            "corpus": recipe.tokenizer_corpus, "chat_template": recipe.chat_template, "dir": "tokenizer",
-            "from": recipe.base_dir}
+    return {**steps.tokenizer_record(recipe, load_tokenizer(out / "tokenizer")), "from": recipe.base_dir}
 
 
 def make_bases(recipe: Recipe, out: Path, log=print) -> dict:

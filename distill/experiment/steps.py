@@ -33,8 +33,8 @@ from planning_eval.floor import knn_floor
 from planning_eval.loaders import load_predictions
 from planning_eval.metrics import score
 
-__all__ = ["rel", "checkpoints", "train_config", "make_data", "make_tokenizer", "random_init", "train_run", "sweep",
-           "choose", "CHECKPOINT_RULE", "filled_reference", "filled_l2", "best_learning_rate", "test_rows",
+__all__ = ["rel", "checkpoints", "train_config", "make_data", "make_tokenizer", "tokenizer_record", "random_init",
+           "train_run", "sweep", "choose", "CHECKPOINT_RULE", "filled_reference", "filled_l2", "best_learning_rate", "test_rows",
            "BASELINE_ROWS", "baseline_metrics", "baseline_rows", "drive_rows", "FIGURE_EPISODES"]
 
 FIGURE_EPISODES = 4  # the closed-loop episodes a stage keeps for the report's figure
@@ -87,9 +87,13 @@ def make_tokenizer(recipe: Recipe, out: Path) -> dict:
     tok = train_tokenizer(texts, recipe.tokenizer_vocab, numbers=recipe.tokenizer_numbers,
                           chat_template=recipe.chat_template)
     save_tokenizer(tok, out / "tokenizer")
+    return tokenizer_record(recipe, tok)
+
+
+def tokenizer_record(recipe: Recipe, tok) -> dict:
+    """The tokenizer stage's result for ``tok``, the recipe's tokenizer in ``out/tokenizer``."""
     return {"size": len(tok), "numbers": recipe.tokenizer_numbers, "corpus": recipe.tokenizer_corpus,
-            "chat_template": recipe.chat_template,
-            "dir": "tokenizer"}
+            "chat_template": recipe.chat_template, "dir": "tokenizer"}
 
 
 def random_init(out: Path, role: str, preset: str, weights_seed: int, tag: str) -> str:
