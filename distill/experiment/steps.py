@@ -34,7 +34,8 @@ from planning_eval.loaders import load_predictions
 from planning_eval.metrics import score
 
 __all__ = ["rel", "checkpoints", "train_config", "make_data", "make_tokenizer", "tokenizer_record", "random_init",
-           "train_run", "sweep", "choose", "CHECKPOINT_RULE", "filled_reference", "filled_l2", "best_learning_rate", "test_rows",
+           "train_run", "sweep", "choose", "CHECKPOINT_RULE", "filled_reference", "filled_l2", "best_learning_rate",
+           "test_rows",
            "BASELINE_ROWS", "baseline_metrics", "baseline_rows", "drive_rows", "FIGURE_EPISODES"]
 
 FIGURE_EPISODES = 4  # the closed-loop episodes a stage keeps for the report's figure
