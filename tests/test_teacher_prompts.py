@@ -89,3 +89,110 @@ def test_the_overlap_is_refused_off_the_cpu_and_with_a_sharded_teacher(fixture_d
                                              f"teacher: {why}"):
             setup(dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, teacher_fsdp=True)))
     assert not (tmp_path / "run").exists()  # refused before the run directory is made
+
+
+# ---- train.cache_teacher_prompts: one prompt forward per example, kept for the run -------------------
+def shared_rows(shared: int, seed=0):
+    """``rows`` with the same ``shared`` ids in front of every prompt (a system prompt)."""
+    prompts, completions = rows(seed)
+    head = torch.randint(1, VOCAB, (shared,), generator=torch.Generator().manual_seed(seed + 100)).tolist()
+    return [head + p for p in prompts], completions
+
+
+def test_common_prefix():
+    assert teacher_prompts.common_prefix([[1, 2, 3, 4], [1, 2, 3, 5, 6], [1, 2, 3, 4, 7]]) == (1, 2, 3)
+    assert teacher_prompts.common_prefix([[1, 2, 3], [1, 2, 3, 4]]) == (1, 2)  # the shortest keeps a token
+    assert teacher_prompts.common_prefix([[4, 5]]) == (4,)
+    assert teacher_prompts.common_prefix([[1, 2], [3, 2]]) == () == teacher_prompts.common_prefix([])
+
+
+@pytest.mark.parametrize("kv,shared", [(1, 0), (2, 0), (2, 24)])
+def test_the_cached_prompts_then_completions_equal_the_full_forward_where_a_loss_reads(kv, shared):
+    teacher = CausalLM(tiny_qwen3_config(VOCAB, kv=kv), seed=3).eval()
+    prompts, completions = shared_rows(shared)
+    tokens, attn, comp = collate(prompts, completions, 0)
+    read = comp[:, 1:]  # the positions a teacher's loss reads: the last prompt token's and the completion's but last
+    prefix = teacher_prompts.common_prefix(prompts)
+    assert len(prefix) >= shared
+    cache = teacher_prompts.PromptCache(teacher, 0, prefix)
+    with torch.no_grad():
+        ref = teacher.hidden_states(tokens, attn)[:, :-1]  # (B, T-1, K)
+        scored = cache.scores([10, 11, 12, 13], prompts, max(map(len, completions)))
+        got = teacher_prompts.hidden_states(teacher, scored, tokens, attn)[:, :-1]
+    assert len(cache) == 4
+    assert cache.nbytes() == teacher_prompts.cache_bytes(teacher, map(len, prompts), len(prefix))
+    torch.testing.assert_close(got[read], ref[read], atol=1e-5, rtol=0)
+    assert got[read].abs().max() > 0.1
+    assert not got[~attn[:, :-1]].any()  # pad positions are zeros
+
+
+@pytest.mark.parametrize("shared", [0, 24])
+def test_a_cached_entry_has_the_same_bits_whichever_micro_batch_first_met_it(shared):
+    teacher = CausalLM(tiny_qwen3_config(VOCAB), seed=3).eval()
+    prompts, _ = shared_rows(shared)
+    prefix = teacher_prompts.common_prefix(prompts)
+    alone, together = (teacher_prompts.PromptCache(teacher, 0, prefix) for _ in range(2))
+    together.scores([0, 1, 2, 3], prompts, 4)
+    for e in (2, 0):
+        alone.scores([e], [prompts[e]], 4)
+    for e in (0, 2):  # an example's entry is the batch-1 forward of its own tokens alone
+        a, b = alone._entry(e, prompts[e]), together._entry(e, prompts[e])
+        assert all(torch.equal(x, y) for x, y in zip(a[1:], b[1:]))
+    again = together.scores([3, 1], [prompts[3], prompts[1]], 4)  # met again: nothing recomputed
+    assert len(together) == 4
+    n3 = len(prompts[3]) - len(prefix)
+    assert torch.equal(again.cache.k[:, 0, :, -4 - n3:-4], together._entry(3, prompts[3])[1])
+
+
+def test_the_cache_refuses_an_example_that_comes_with_another_prompt():
+    teacher = CausalLM(tiny_qwen3_config(VOCAB), seed=3).eval()
+    prompts, _ = rows()
+    cache = teacher_prompts.PromptCache(teacher, 0)
+    cache.scores([5], [prompts[0]], 4)
+    with pytest.raises(RuntimeError, match="example 5 came with another prompt than the one cached for it"):
+        cache.scores([5], [prompts[1]], 4)
+    with pytest.raises(ValueError, match="need as many examples as prompts"):
+        cache.scores([1, 2], [prompts[0]], 4)
+    prefixed = teacher_prompts.PromptCache(teacher, 0, prompts[0][:3])
+    with pytest.raises(RuntimeError, match=r"the prompt of example 1 \(5 tokens\) does not begin with the cache's "
+                                           "3-token prefix"):
+        prefixed.scores([1], [prompts[1]], 4)
+
+
+@pytest.mark.parametrize("method", ["gkd", "rl"])
+def test_training_with_the_prompt_cache_matches_training_without_it(method, fixture_data_dir, sft_teacher_dir,
+                                                                    tmp_path, monkeypatch):
+    from distill.training.trainer import train
+
+    met = []
+    entry = teacher_prompts.PromptCache._entry
+    monkeypatch.setattr(teacher_prompts.PromptCache, "_entry",
+                        lambda self, e, p: met.append((e, e in self._entries)) or entry(self, e, p))
+    history = {}
+    for cached in (False, True):
+        cfg = tiny_cfg(method, fixture_data_dir, str(tmp_path / f"{method}_{cached}"), teacher=sft_teacher_dir,
+                       steps=4, cache_teacher_prompts=cached)
+        history[cached] = train(cfg)
+    assert len(met) == 4 * cfg.train.batch_size  # every row of every step scored through the cache
+    assert {e for e, _ in met} == set(range(16)) and sum(not hit for _, hit in met) == 16  # each prompt once
+    for a, b in zip(history[False], history[True]):
+        assert math.isfinite(a["loss"])
+        assert a["valid_tokens"] == b["valid_tokens"]  # the same rollouts
+        assert abs(a["loss"] - b["loss"]) <= 1e-5 * abs(a["loss"]) + 1e-7, (a["loss"], b["loss"])
+
+
+def test_the_prompt_cache_is_refused_with_a_sharded_teacher_and_beside_the_overlap(fixture_data_dir, sft_teacher_dir,
+                                                                                   tmp_path, monkeypatch):
+    from distill.training import distributed as dd
+    from distill.training.trainer import setup
+
+    cfg = tiny_cfg("gkd", fixture_data_dir, str(tmp_path / "run"), teacher=sft_teacher_dir,
+                   cache_teacher_prompts=True)
+    monkeypatch.setattr(dd, "setup", lambda *a, **k: dd.Dist(world_size=2))
+    with pytest.raises(ValueError, match=r"cache_teacher_prompts=true needs an unsharded teacher: its teacher is "
+                                         r"FSDP-sharded \(model.teacher_fsdp\)"):
+        setup(dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, teacher_fsdp=True)))
+    both = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, overlap_teacher_prompts=True))
+    with pytest.raises(ValueError, match="cache_teacher_prompts and train.overlap_teacher_prompts are both true"):
+        setup(both)
+    assert not (tmp_path / "run").exists()

@@ -65,6 +65,7 @@ class Recipe:
     batch_size: int = 8
     micro_batch_size: int = 8
     share_prefix: bool = True  # train.share_prefix: each micro-batch's system prompt computed once
+    cache_teacher_prompts: bool = True  # train.cache_teacher_prompts: each prompt through the teacher once a run
     # teacher SFT in batches of similar length (less padding, faster steps); the short student runs keep
     # shuffled batches: with grouped batches every student of one mini run was worse
     teacher_group_by_length: bool = True
@@ -136,7 +137,7 @@ _EVAL = ("max_new_tokens", "eval_batch_size", "val_limit")
 _TEACHER = _TOKENIZER + _TRAINING + ("teacher_model", "teacher_group_by_length", "teacher_epochs", "teacher_lr")
 _STUDENT_INIT = _TOKENIZER + _TRAINING + ("student_model", "student_init_steps", "student_init_lr")
 _SFT_STUDENT = _STUDENT_INIT + ("student_epochs", "teacher_epochs", "student_lr", "student_train_examples")
-_DISTILLED = _TEACHER + _EVAL + _SFT_STUDENT + ("distill_loss_norm", "primary_teacher_seed")
+_DISTILLED = _TEACHER + _EVAL + _SFT_STUDENT + ("distill_loss_norm", "cache_teacher_prompts", "primary_teacher_seed")
 _CLOSED = ("closed_loop_episodes", "closed_loop_duration", "closed_loop_replan_every", "closed_loop_seed")
 _SFT_LONG = _TEACHER + ("student_model",)
 STAGE_FIELDS = {

@@ -70,6 +70,7 @@ def train_config(recipe: Recipe, method: str, *, data: Path, out: Path, student:
         train=dataclasses.replace(cfg.train, lr=lr, epochs=epochs, max_steps=max_steps, batch_size=recipe.batch_size,
                                   micro_batch_size=recipe.micro_batch_size, warmup_steps=0,
                                   share_prefix=recipe.share_prefix,
+                                  cache_teacher_prompts=recipe.cache_teacher_prompts and distilled,
                                   loss_norm=recipe.distill_loss_norm if distilled else "global"),
         sampling=dataclasses.replace(cfg.sampling, max_new_tokens=recipe.max_new_tokens),
         log=dataclasses.replace(cfg.log, every_steps=10),

@@ -155,6 +155,11 @@ class TrainConfig:
     """With a teacher, on the CPU: the teacher's forward over the step's prompts runs in a second thread during the
     rollout, and afterwards only the completions go through it (distill/training/teacher_prompts.py). The teacher's
     floats change by reduction order (~1e-6), hence off by default; needs an unsharded teacher."""
+    cache_teacher_prompts: bool = False
+    """With a teacher: each training example's prompt goes through the teacher once, its K/V kept for the run, and
+    every step runs only the completions against them (distill/training/teacher_prompts.py, ``PromptCache``). Memory:
+    K/V of every prompt token of the examples met (the log states the estimate); floats change by reduction order,
+    hence off by default; needs an unsharded teacher."""
     share_prefix: bool = False
     """The teacher's and the student's training forwards compute the tokens that every row of a micro-batch
     begins with (the system prompt) once, and each row's rest against their keys (``CausalLM.hidden_states``):
@@ -351,6 +356,9 @@ class RunConfig:
             which = " / ".join(methods.names(lambda x: x.prompt_loss))
             raise ValueError(f"train.completion_only_loss=false is an {which} option; method {self.method!r} "
                              "trains on its completions only")
+        if self.train.cache_teacher_prompts and self.train.overlap_teacher_prompts:
+            raise ValueError("train.cache_teacher_prompts and train.overlap_teacher_prompts are both true: choose one "
+                             "(with the cache the teacher scores each prompt once, so there is nothing to overlap)")
 
 
 def field_docs(cls) -> dict[str, str]:

@@ -1,4 +1,6 @@
-"""The teacher's prompts scored while the student samples (``train.overlap_teacher_prompts``).
+"""The teacher's prompts scored apart from the completions: while the student samples
+(``train.overlap_teacher_prompts``), or once per training example for the whole run
+(``train.cache_teacher_prompts``).
 
 A step knows its rows' prompts before its rollout, and the teacher's forward over a prompt does
 not depend on the completion that follows it. ``start`` runs, in one background thread at one
@@ -17,6 +19,10 @@ hidden states of magnitude ~3.5 in fp32, tiny models; ``tests/test_teacher_promp
 1e-5). That changes the loss in its last digits, which is why the option is off by default. It
 needs a teacher whose forward runs no collectives (not FSDP-sharded) on the CPU, where a second
 thread has a core of its own to run on.
+
+``PromptCache`` (``train.cache_teacher_prompts``) keeps each training example's prompt K/V for the
+run, so that after the first epoch the teacher runs only the completions; its class docstring says
+what it holds and costs.
 """
 from __future__ import annotations
 
@@ -27,7 +33,8 @@ import torch
 
 from rollout import KVCache, left_pad
 
-__all__ = ["PromptScores", "start", "score_prompts", "hidden_states"]
+__all__ = ["PromptScores", "start", "score_prompts", "hidden_states", "PromptCache", "common_prefix", "cache_bytes",
+           "from_cache"]
 
 
 @dataclasses.dataclass
@@ -100,3 +107,148 @@ def hidden_states(teacher, scores: PromptScores, tokens: torch.Tensor, attn: tor
     for b, (n, c) in enumerate(zip(lengths, completions)):
         out[b, n:n + len(c)] = h[b, :len(c)]
     return out
+
+
+def common_prefix(prompts) -> tuple[int, ...]:
+    """The longest run of ids that every prompt begins with, one id shorter than the shortest prompt
+    at most (so that each prompt keeps a token of its own, whose hidden state predicts its completion)."""
+    prompts = [tuple(p) for p in prompts]
+    if not prompts:
+        return ()
+    first, n = prompts[0], min(len(p) for p in prompts) - 1
+    for p in prompts[1:]:
+        k = 0
+        while k < n and p[k] == first[k]:
+            k += 1
+        n = k
+    return first[:max(n, 0)]
+
+
+def cache_bytes(teacher, prompt_lengths, prefix: int = 0) -> int:
+    """Bytes a ``PromptCache`` of ``teacher`` holds once it has met prompts of these lengths, all
+    beginning with a common prefix of ``prefix`` tokens (kept once): K and V of every layer and kept
+    token, and one hidden state per prompt, in the teacher's dtype."""
+    num_layers, num_kv, head_dim = teacher.kv_layout()
+    param = next(teacher.parameters())
+    per_token, hidden = 2 * num_layers * num_kv * head_dim, teacher.config.hidden_size
+    return (per_token * prefix + sum(per_token * (n - prefix) + hidden for n in prompt_lengths)) * param.element_size()
+
+
+class PromptCache:
+    """The teacher's prompt K/V and last prompt hidden state per training example.
+
+    It keeps, for each training example, the K/V of its prompt through the frozen teacher and the
+    final-norm hidden state of the prompt's last token (the one that predicts the first completion
+    token; the methods with a teacher supervise completions only). An example's entry is computed
+    the first time a step meets it, alone: its tokens after ``prefix`` at batch 1 without padding,
+    against the prefix's keys (the same bits whichever micro-batch, step or resumption it first
+    comes in); every later step that meets the example runs only its completion (``scores`` then
+    ``hidden_states``). What it saves is the prompt's forward: on the miniature's prompts (~440
+    tokens, 274 of them the shared system prompt) against ~85-token answers, most of the teacher's
+    work. It holds the entries for the run (``cache_bytes`` estimates them: 2 KB per prompt token
+    of the tiny teacher in fp32, 0.34 MB per miniature prompt once the system prompt is kept once;
+    150 KB per token for Qwen3-8B in bf16), so it is for datasets whose prompts fit in memory
+    beside the models. Its floats differ from the full forward's by reduction order, as the
+    overlap's do (module docstring), and the completions' shapes follow the micro-batch (its
+    longest prompt and completion), so unlike the full forward a row's bits may change with the
+    rows beside it; hence off by default. It needs a teacher whose forward runs no collectives (not
+    FSDP-sharded): ranks meet different new examples.
+
+    ``prefix``: ids that every prompt the cache will meet begins with (``common_prefix`` of the
+    training prompts, e.g. the system prompt): their K/V are computed once and kept once, and each
+    example's own tokens go through the teacher against them. ``teacher`` must stay frozen for the
+    cache's life."""
+
+    def __init__(self, teacher, pad_token_id: int, prefix=()):
+        self.teacher, self.pad, self.prefix = teacher, pad_token_id, tuple(prefix)
+        self._prefix_kv: tuple[torch.Tensor, torch.Tensor] | None = None  # k, v (L, Hkv, S, D)
+        # example -> (its prompt ids, k and v of its tokens after the prefix (L, Hkv, P - S, D),
+        # the last prompt token's hidden state (K,))
+        self._entries: dict[int, tuple[tuple[int, ...], torch.Tensor, torch.Tensor, torch.Tensor]] = {}
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def nbytes(self) -> int:
+        """Bytes of the prefix and the entries held."""
+        held = sum(k.nbytes + v.nbytes + h.nbytes for _, k, v, h in self._entries.values())
+        return held + (sum(t.nbytes for t in self._prefix_kv) if self._prefix_kv is not None else 0)
+
+    def _layout(self, batch: int, length: int) -> KVCache:
+        param = next(self.teacher.parameters())
+        num_layers, num_kv, head_dim = self.teacher.kv_layout()
+        return KVCache(num_layers, batch, length, num_kv, head_dim, dtype=param.dtype, device=param.device)
+
+    def _entry(self, example: int, prompt: list[int]):
+        entry = self._entries.get(example)
+        if entry is not None:
+            if entry[0] != tuple(prompt):
+                raise RuntimeError(f"teacher prompt cache: example {example} came with another prompt than the one "
+                                   "cached for it (the training examples changed during the run)")
+            return entry
+        S, n = len(self.prefix), len(prompt)
+        if n <= S or tuple(prompt[:S]) != self.prefix:
+            raise RuntimeError(f"teacher prompt cache: the prompt of example {example} ({n} tokens) does not begin "
+                               f"with the cache's {S}-token prefix and go on past it")
+        param = next(self.teacher.parameters())
+        if S and self._prefix_kv is None:
+            scored = score_prompts(self.teacher, [list(self.prefix)], 0, self.pad)  # batch 1, computed once
+            self._prefix_kv = (scored.cache.k[:, 0], scored.cache.v[:, 0])
+        cache = self._layout(1, n)
+        if S:
+            cache.open(torch.ones(1, S, dtype=torch.bool, device=param.device))
+            cache.k[:, 0, :, :S], cache.v[:, 0, :, :S] = self._prefix_kv
+        ids = torch.tensor([prompt[S:]], dtype=torch.long, device=param.device)  # (1, n - S): batch 1, no padding
+        cache.open(torch.ones_like(ids, dtype=torch.bool))
+        positions = torch.arange(S, n, device=param.device)[None]
+        hidden = self.teacher(ids, position_ids=positions, cache=cache, return_hidden=True)  # (1, n - S, K)
+        entry = (tuple(prompt), cache.k[:, 0, :, S:].clone(), cache.v[:, 0, :, S:].clone(), hidden[0, -1].clone())
+        self._entries[example] = entry
+        return entry
+
+    @torch.no_grad()
+    def scores(self, examples: list[int], prompts: list[list[int]], room: int) -> PromptScores:
+        """One micro-batch's ``PromptScores`` (``examples`` its rows' example indices, ``prompts`` their
+        prompt ids), from the cache, computing the entries it lacks; ``room`` cache slots after the
+        longest prompt for the completions. Only the last prompt token's hidden state of each row is
+        kept; the other prompt positions are zeros (no loss with a teacher reads them)."""
+        if len(examples) != len(prompts) or not examples:
+            raise ValueError(f"PromptCache.scores: need as many examples as prompts (> 0), got {len(examples)} "
+                             f"and {len(prompts)}")
+        entries = [self._entry(e, p) for e, p in zip(examples, prompts)]
+        param, S = next(self.teacher.parameters()), len(self.prefix)
+        B, P = len(entries), max(len(p) for p in prompts)
+        cache = self._layout(B, P + max(room, 1))
+        valid = torch.zeros(B, P, dtype=torch.bool, device=param.device)
+        hidden = torch.zeros(B, P, self.teacher.config.hidden_size, dtype=param.dtype, device=param.device)
+        for b, (ids, _, _, h) in enumerate(entries):
+            valid[b, P - len(ids):] = True
+            hidden[b, P - 1] = h
+        cache.open(valid)  # the prompts' slots, left-padded to a common end as ``score_prompts`` lays them
+        for b, (ids, k, v, _) in enumerate(entries):
+            start = P - len(ids)
+            if S:
+                cache.k[:, b, :, start:start + S], cache.v[:, b, :, start:start + S] = self._prefix_kv
+            cache.k[:, b, :, start + S:P], cache.v[:, b, :, start + S:P] = k, v
+        return PromptScores(prompts=[list(p) for p in prompts], cache=cache, hidden=hidden)
+
+
+class _FromCache:
+    """``from_cache``'s answer: ``result()`` as a future's, computed when first asked for."""
+
+    def __init__(self, cache: PromptCache, batches, rooms):
+        self._cache, self._batches, self._rooms, self._result = cache, batches, rooms, None
+
+    def result(self) -> list[PromptScores]:
+        if self._result is None:
+            self._result = [self._cache.scores([e for e, _ in mb], [p for _, p in mb], room)
+                            for mb, room in zip(self._batches, self._rooms)]
+        return self._result
+
+
+def from_cache(cache: PromptCache, batches: list[list[tuple[int, list[int]]]], rooms: list[int]):
+    """What ``start`` returns, from ``cache``: an object whose ``result()`` is the list of
+    ``PromptScores`` of the micro-batches (each a list of (example index, prompt ids)), computed in
+    the caller's thread when it is first asked for (after the rollout, so that the teacher's time is
+    counted as the teacher's)."""
+    return _FromCache(cache, batches, rooms)

@@ -149,6 +149,7 @@ class Run:
     save_dtype: torch.dtype  # of the checkpoints' model.safetensors (checkpoint.dtype)
     lock: object = None  # rank 0: the run directory's DirectoryLock (run_dir), held until ``train`` ends
     curves: object = None  # rank 0 with train.tensorboard: the TensorBoard writer (distill.training.curves)
+    prompt_cache: object = None  # with train.cache_teacher_prompts: the teacher_prompts.PromptCache
 
 
 def _sync(device) -> float:
@@ -261,6 +262,9 @@ def setup(cfg: RunConfig, *, resume: str | None = None, overwrite: bool = False,
         if why:
             raise ValueError("train.overlap_teacher_prompts=true needs a CPU run with an unsharded teacher: "
                              + " and ".join(why))
+    if cfg.train.cache_teacher_prompts and m.needs_teacher and cfg.model.teacher_fsdp and d.enabled:
+        raise ValueError("train.cache_teacher_prompts=true needs an unsharded teacher: its teacher is FSDP-sharded "
+                         "(model.teacher_fsdp), and the ranks meet different new prompts")
     if cfg.sampling.cuda_graph and d.device.type != "cuda":
         raise ValueError(f"sampling.cuda_graph=true needs a CUDA device, the run's device is {d.device} "
                          "(leave it unset: CUDA graphs are on exactly when the device is CUDA)")
@@ -279,6 +283,17 @@ def setup(cfg: RunConfig, *, resume: str | None = None, overwrite: bool = False,
         if lock is not None:
             lock.release()
         raise
+
+
+def _prompt_cache(cfg: RunConfig, teacher: CausalLM | None, tokenizer, examples: list[Example], log):
+    """With ``train.cache_teacher_prompts`` and a teacher: the run's (empty) ``teacher_prompts.PromptCache``."""
+    if not (cfg.train.cache_teacher_prompts and teacher is not None):
+        return None
+    prefix = teacher_prompts.common_prefix(e.prompt_ids for e in examples)
+    need = teacher_prompts.cache_bytes(teacher, [len(e.prompt_ids) for e in examples], len(prefix))
+    log(f"train.cache_teacher_prompts: the teacher's prompt cache holds up to {need / 2**30:.2f} GiB "
+        f"({len(examples)} examples, a common prefix of {len(prefix)} tokens kept once)")
+    return teacher_prompts.PromptCache(teacher, pad_token_id(tokenizer), prefix)
 
 
 def _setup_locked(cfg: RunConfig, d: dd.Dist, m: Method, dtype: torch.dtype, ckpt: str | None, log, lock, *,
@@ -359,7 +374,8 @@ def _setup_locked(cfg: RunConfig, d: dd.Dist, m: Method, dtype: torch.dtype, ckp
                eos=eos_token_ids(tokenizer), pad=pad_token_id(tokenizer), examples=examples, batcher=batcher,
                micro=micro, accum=accum, total=total, optim=optim, sched=sched, start=start, fingerprint=fingerprint,
                base_generation=read_generation_config(source) if os.path.isdir(source) else None,
-               metrics_path=metrics_path, last_saved=ckpt, log=log, save_dtype=save_dtype, lock=lock)
+               metrics_path=metrics_path, last_saved=ckpt, log=log, save_dtype=save_dtype, lock=lock,
+               prompt_cache=_prompt_cache(cfg, teacher, tokenizer, examples, log))
 
 
 # ---- the phases of a step ------------------------------------------------------------------------
@@ -444,8 +460,14 @@ def normalisation(run: Run, batches: list[MicroBatch]) -> tuple[float | None, fl
 
 def start_teacher_prompts(run: Run, mbs: list[list[Row]]):
     """With ``train.overlap_teacher_prompts`` and a step that samples: the teacher's forward over each
-    micro-batch's prompts, started in a background thread (distill/training/teacher_prompts.py); else None."""
+    micro-batch's prompts, started in a background thread (distill/training/teacher_prompts.py); with
+    ``train.cache_teacher_prompts``: the same from the run's prompt cache, computed when asked for; else None."""
     cfg = run.cfg
+    if run.prompt_cache is not None:
+        batches = [[(r.example, list(run.examples[r.example].prompt_ids)) for r in mb] for mb in mbs]
+        rooms = [max(max(cfg.sampling.max_new_tokens, len(run.examples[r.example].answer_ids)) for r in mb)
+                 for mb in mbs]
+        return teacher_prompts.from_cache(run.prompt_cache, batches, rooms)
     if not (cfg.train.overlap_teacher_prompts and run.teacher is not None and any(r.on_policy for mb in mbs
                                                                                   for r in mb)):
         return None
