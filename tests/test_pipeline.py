@@ -307,16 +307,17 @@ def test_the_checkpoint_rule_is_one_number_per_checkpoint(tmp_path):
 
 @pytest.mark.slow
 def test_workers_run_independent_stages_in_child_processes(tmp_path):
-    """--workers 2: the first teacher (a solo stage) trains alone on both threads; then the two
-    seeds' warm-ups run at once, each in a child process with its log and one thread; a worker whose
-    dependency is missing fails with the stage named."""
+    """--workers 2 with teacher_solo: the first teacher (a solo stage) trains alone on both threads;
+    then the two seeds' warm-ups run at once, each in a child process with its log and one thread; a
+    worker whose dependency is missing fails with the stage named. Without teacher_solo no stage is solo."""
     import dataclasses
 
     from distill.experiment import pipeline, runner
     from distill.experiment.graph import stage_graph
     from distill.experiment.recipes import RECIPES
 
-    recipe = dataclasses.replace(RECIPES["smoke"], student_init_steps=3, teacher_epochs=1)
+    assert not [n.name for n in stage_graph(RECIPES["smoke"], tmp_path) if n.solo]
+    recipe = dataclasses.replace(RECIPES["smoke"], student_init_steps=3, teacher_epochs=1, teacher_solo=True)
     (tmp_path / "stages").mkdir()
     (tmp_path / "stages" / "recipe.json").write_text(json.dumps(dataclasses.asdict(recipe)))
     wanted = ("data", "tokenizer", "bases", "teacher.t0", "student_init.s0", "student_init.s1")

@@ -127,21 +127,30 @@ def test_the_cached_prompts_then_completions_equal_the_full_forward_where_a_loss
 
 
 @pytest.mark.parametrize("shared", [0, 24])
-def test_a_cached_entry_has_the_same_bits_whichever_micro_batch_first_met_it(shared):
+def test_a_fill_is_deterministic_and_scores_compute_only_what_is_missing(shared, monkeypatch):
     teacher = CausalLM(tiny_qwen3_config(VOCAB), seed=3).eval()
     prompts, _ = shared_rows(shared)
     prefix = teacher_prompts.common_prefix(prompts)
-    alone, together = (teacher_prompts.PromptCache(teacher, 0, prefix) for _ in range(2))
-    together.scores([0, 1, 2, 3], prompts, 4)
-    for e in (2, 0):
-        alone.scores([e], [prompts[e]], 4)
-    for e in (0, 2):  # an example's entry is the batch-1 forward of its own tokens alone
-        a, b = alone._entry(e, prompts[e]), together._entry(e, prompts[e])
-        assert all(torch.equal(x, y) for x, y in zip(a[1:], b[1:]))
-    again = together.scores([3, 1], [prompts[3], prompts[1]], 4)  # met again: nothing recomputed
-    assert len(together) == 4
+    first, again, alone = (teacher_prompts.PromptCache(teacher, 0, prefix) for _ in range(3))
+    for cache in (first, again):
+        cache.fill(range(4), prompts)
+    alone.fill(range(4), prompts, batch_size=1)
+    for e in range(4):
+        assert all(torch.equal(x, y) for x, y in zip(first._entries[e][1:], again._entries[e][1:]))
+        for x, y in zip(first._entries[e][1:], alone._entries[e][1:]):  # a group's padding: rounding only
+            torch.testing.assert_close(x, y, atol=1e-5, rtol=0)
+    groups = []
+    compute = teacher_prompts.PromptCache._compute
+    monkeypatch.setattr(teacher_prompts.PromptCache, "_compute",
+                        lambda self, g: groups.append([e for e, _ in g]) or compute(self, g))
+    scored = first.scores([3, 1], [prompts[3], prompts[1]], 4)  # all there: nothing computed
+    assert groups == [] and len(first) == 4
     n3 = len(prompts[3]) - len(prefix)
-    assert torch.equal(again.cache.k[:, 0, :, -4 - n3:-4], together._entry(3, prompts[3])[1])
+    assert torch.equal(scored.cache.k[:, 0, :, -4 - n3:-4], first._entries[3][1])
+    assert torch.equal(scored.hidden[0, -1], first._entries[3][3])
+    fresh = teacher_prompts.PromptCache(teacher, 0, prefix)
+    fresh.scores([2, 0, 2], [prompts[2], prompts[0], prompts[2]], 4)  # the missing ones, once each, as one group
+    assert groups == [[2, 0]] and len(fresh) == 2
 
 
 def test_the_cache_refuses_an_example_that_comes_with_another_prompt():
@@ -164,17 +173,19 @@ def test_training_with_the_prompt_cache_matches_training_without_it(method, fixt
                                                                     tmp_path, monkeypatch):
     from distill.training.trainer import train
 
-    met = []
-    entry = teacher_prompts.PromptCache._entry
-    monkeypatch.setattr(teacher_prompts.PromptCache, "_entry",
-                        lambda self, e, p: met.append((e, e in self._entries)) or entry(self, e, p))
+    groups, scored = [], []
+    compute, scores = teacher_prompts.PromptCache._compute, teacher_prompts.PromptCache.scores
+    monkeypatch.setattr(teacher_prompts.PromptCache, "_compute",
+                        lambda self, g: groups.append([e for e, _ in g]) or compute(self, g))
+    monkeypatch.setattr(teacher_prompts.PromptCache, "scores",
+                        lambda self, e, p, room: scored.append(len(e)) or scores(self, e, p, room))
     history = {}
     for cached in (False, True):
         cfg = tiny_cfg(method, fixture_data_dir, str(tmp_path / f"{method}_{cached}"), teacher=sft_teacher_dir,
                        steps=4, cache_teacher_prompts=cached)
         history[cached] = train(cfg)
-    assert len(met) == 4 * cfg.train.batch_size  # every row of every step scored through the cache
-    assert {e for e, _ in met} == set(range(16)) and sum(not hit for _, hit in met) == 16  # each prompt once
+    assert groups == [list(range(16))]  # every training prompt once, when the run starts, in the file's order
+    assert sum(scored) == 4 * cfg.train.batch_size  # every row of every step scored through the cache
     for a, b in zip(history[False], history[True]):
         assert math.isfinite(a["loss"])
         assert a["valid_tokens"] == b["valid_tokens"]  # the same rollouts

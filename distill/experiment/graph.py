@@ -78,9 +78,9 @@ def _teacher(c: Context, t: int, r: dict) -> dict:
 def _teacher_stages(c: Context) -> list[Node]:
     nodes = []
     for t in c.recipe.teacher_seeds:
-        # every distilled student waits for the first teacher: it trains alone, on all threads, under --workers
+        # every distilled student waits for the first teacher: with teacher_solo it trains alone, on all threads
         nodes.append(Node(f"teacher.t{t}", _init_deps(c), partial(_teacher, c, t),
-                          solo=t == c.recipe.primary_teacher_seed))
+                          solo=c.recipe.teacher_solo and t == c.recipe.primary_teacher_seed))
         nodes.append(_sweep_node(c, f"teacher.t{t}", f"teacher_sweep.t{t}"))
     return nodes
 

@@ -69,6 +69,9 @@ class Recipe:
     # teacher SFT in batches of similar length (less padding, faster steps); the short student runs keep
     # shuffled batches: with grouped batches every student of one mini run was worse
     teacher_group_by_length: bool = True
+    # under --workers: the first teacher trains alone on every thread (Node.solo) instead of on one thread
+    # beside the stages that do not wait for it (docs/experiment.md, "Workers")
+    teacher_solo: bool = False
     teacher_epochs: int = 6
     teacher_lr: float = 3e-3
     student_init_steps: int = 400

@@ -139,20 +139,20 @@ class PromptCache:
 
     It keeps, for each training example, the K/V of its prompt through the frozen teacher and the
     final-norm hidden state of the prompt's last token (the one that predicts the first completion
-    token; the methods with a teacher supervise completions only). An example's entry is computed
-    the first time a step meets it, alone: its tokens after ``prefix`` at batch 1 without padding,
-    against the prefix's keys (the same bits whichever micro-batch, step or resumption it first
-    comes in); every later step that meets the example runs only its completion (``scores`` then
-    ``hidden_states``). What it saves is the prompt's forward: on the miniature's prompts (~440
-    tokens, 274 of them the shared system prompt) against ~85-token answers, most of the teacher's
-    work. It holds the entries for the run (``cache_bytes`` estimates them: 2 KB per prompt token
-    of the tiny teacher in fp32, 0.34 MB per miniature prompt once the system prompt is kept once;
-    150 KB per token for Qwen3-8B in bf16), so it is for datasets whose prompts fit in memory
-    beside the models. Its floats differ from the full forward's by reduction order, as the
-    overlap's do (module docstring), and the completions' shapes follow the micro-batch (its
-    longest prompt and completion), so unlike the full forward a row's bits may change with the
-    rows beside it; hence off by default. It needs a teacher whose forward runs no collectives (not
-    FSDP-sharded): ranks meet different new examples.
+    token; the methods with a teacher supervise completions only). ``fill`` computes the entries, a
+    group of prompts at a time: their tokens after ``prefix``, right-padded, against the prefix's
+    keys; the trainer fills every training example's when the run starts, in the order of the
+    training file, so that an entry's bits do not depend on the steps or a resumption. Every step
+    then runs only its rows' completions (``scores`` then ``hidden_states``). What it saves is the
+    prompt's forward: on the miniature's prompts (~440 tokens, 274 of them the shared system prompt)
+    against ~85-token answers, most of the teacher's work. It holds the entries for the run
+    (``cache_bytes`` estimates them: 2 KB per prompt token of the tiny teacher in fp32, 0.34 MB per
+    miniature prompt once the system prompt is kept once; 150 KB per token for Qwen3-8B in bf16), so
+    it is for datasets whose prompts fit in memory beside the models. Its floats differ from the
+    full forward's by reduction order, as the overlap's do (module docstring), and the completions'
+    shapes follow the micro-batch (its longest prompt and completion), so unlike the full forward a
+    row's bits may change with the rows beside it; hence off by default. It needs an unsharded
+    teacher: its cached forwards are not FSDP's.
 
     ``prefix``: ids that every prompt the cache will meet begins with (``common_prefix`` of the
     training prompts, e.g. the system prompt): their K/V are computed once and kept once, and each
@@ -179,32 +179,55 @@ class PromptCache:
         num_layers, num_kv, head_dim = self.teacher.kv_layout()
         return KVCache(num_layers, batch, length, num_kv, head_dim, dtype=param.dtype, device=param.device)
 
-    def _entry(self, example: int, prompt: list[int]):
+    def _check(self, example: int, prompt: tuple[int, ...]) -> bool:
+        """Whether ``example`` has an entry, which must be of ``prompt``."""
         entry = self._entries.get(example)
-        if entry is not None:
-            if entry[0] != tuple(prompt):
-                raise RuntimeError(f"teacher prompt cache: example {example} came with another prompt than the one "
-                                   "cached for it (the training examples changed during the run)")
-            return entry
-        S, n = len(self.prefix), len(prompt)
-        if n <= S or tuple(prompt[:S]) != self.prefix:
-            raise RuntimeError(f"teacher prompt cache: the prompt of example {example} ({n} tokens) does not begin "
-                               f"with the cache's {S}-token prefix and go on past it")
-        param = next(self.teacher.parameters())
+        if entry is not None and entry[0] != prompt:
+            raise RuntimeError(f"teacher prompt cache: example {example} came with another prompt than the one "
+                               "cached for it (the training examples changed during the run)")
+        S = len(self.prefix)
+        if entry is None and (len(prompt) <= S or prompt[:S] != self.prefix):
+            raise RuntimeError(f"teacher prompt cache: the prompt of example {example} ({len(prompt)} tokens) does "
+                               f"not begin with the cache's {S}-token prefix and go on past it")
+        return entry is not None
+
+    @torch.no_grad()
+    def fill(self, examples, prompts, batch_size: int = 16) -> None:
+        """Compute the entries that ``examples`` (their ``prompts``) lack, ``batch_size`` at a time in the
+        order given: each group's tokens after the prefix, right-padded to the group's longest, in one
+        forward against the prefix's keys (computed once, at batch 1)."""
+        todo, seen = [], set()
+        for e, p in zip(examples, prompts):
+            p = tuple(p)
+            if not self._check(e, p) and e not in seen:
+                todo.append((e, p))
+                seen.add(e)
+        for i in range(0, len(todo), batch_size):
+            self._compute(todo[i:i + batch_size])
+
+    def _compute(self, group: list[tuple[int, tuple[int, ...]]]) -> None:
+        param, S = next(self.teacher.parameters()), len(self.prefix)
         if S and self._prefix_kv is None:
-            scored = score_prompts(self.teacher, [list(self.prefix)], 0, self.pad)  # batch 1, computed once
-            self._prefix_kv = (scored.cache.k[:, 0], scored.cache.v[:, 0])
-        cache = self._layout(1, n)
+            scored = score_prompts(self.teacher, [list(self.prefix)], 0, self.pad)
+            self._prefix_kv = (scored.cache.k[:, 0], scored.cache.v[:, 0])  # (L, Hkv, S, D)
+        rests = [p[S:] for _, p in group]
+        B, t = len(group), max(len(r) for r in rests)
+        cache = self._layout(B, S + t)
         if S:
-            cache.open(torch.ones(1, S, dtype=torch.bool, device=param.device))
-            cache.k[:, 0, :, :S], cache.v[:, 0, :, :S] = self._prefix_kv
-        ids = torch.tensor([prompt[S:]], dtype=torch.long, device=param.device)  # (1, n - S): batch 1, no padding
-        cache.open(torch.ones_like(ids, dtype=torch.bool))
-        positions = torch.arange(S, n, device=param.device)[None]
-        hidden = self.teacher(ids, position_ids=positions, cache=cache, return_hidden=True)  # (1, n - S, K)
-        entry = (tuple(prompt), cache.k[:, 0, :, S:].clone(), cache.v[:, 0, :, S:].clone(), hidden[0, -1].clone())
-        self._entries[example] = entry
-        return entry
+            cache.open(torch.ones(B, S, dtype=torch.bool, device=param.device))
+            cache.k[:, :, :, :S], cache.v[:, :, :, :S] = (x[:, None] for x in self._prefix_kv)
+        ids = torch.full((B, t), self.pad, dtype=torch.long, device=param.device)
+        valid = torch.zeros(B, t, dtype=torch.bool, device=param.device)
+        for b, r in enumerate(rests):
+            ids[b, :len(r)] = torch.tensor(r, dtype=torch.long)
+            valid[b, :len(r)] = True
+        cache.open(valid)  # right padding: no real token attends to a pad slot
+        positions = (S + torch.arange(t, device=param.device))[None].expand(B, t)
+        hidden = self.teacher(ids, position_ids=positions, cache=cache, return_hidden=True)  # (B, t, K)
+        for b, ((e, p), r) in enumerate(zip(group, rests)):
+            n = len(r)
+            self._entries[e] = (p, cache.k[:, b, :, S:S + n].clone(), cache.v[:, b, :, S:S + n].clone(),
+                                hidden[b, n - 1].clone())
 
     @torch.no_grad()
     def scores(self, examples: list[int], prompts: list[list[int]], room: int) -> PromptScores:
@@ -215,7 +238,8 @@ class PromptCache:
         if len(examples) != len(prompts) or not examples:
             raise ValueError(f"PromptCache.scores: need as many examples as prompts (> 0), got {len(examples)} "
                              f"and {len(prompts)}")
-        entries = [self._entry(e, p) for e, p in zip(examples, prompts)]
+        self.fill(examples, prompts)
+        entries = [self._entries[e] for e in examples]
         param, S = next(self.teacher.parameters()), len(self.prefix)
         B, P = len(entries), max(len(p) for p in prompts)
         cache = self._layout(B, P + max(room, 1))

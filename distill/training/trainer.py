@@ -286,14 +286,18 @@ def setup(cfg: RunConfig, *, resume: str | None = None, overwrite: bool = False,
 
 
 def _prompt_cache(cfg: RunConfig, teacher: CausalLM | None, tokenizer, examples: list[Example], log):
-    """With ``train.cache_teacher_prompts`` and a teacher: the run's (empty) ``teacher_prompts.PromptCache``."""
+    """With ``train.cache_teacher_prompts`` and a teacher: the run's ``teacher_prompts.PromptCache``, filled
+    with every training example's prompt in the order of the file."""
     if not (cfg.train.cache_teacher_prompts and teacher is not None):
         return None
     prefix = teacher_prompts.common_prefix(e.prompt_ids for e in examples)
     need = teacher_prompts.cache_bytes(teacher, [len(e.prompt_ids) for e in examples], len(prefix))
-    log(f"train.cache_teacher_prompts: the teacher's prompt cache holds up to {need / 2**30:.2f} GiB "
-        f"({len(examples)} examples, a common prefix of {len(prefix)} tokens kept once)")
-    return teacher_prompts.PromptCache(teacher, pad_token_id(tokenizer), prefix)
+    cache, t0 = teacher_prompts.PromptCache(teacher, pad_token_id(tokenizer), prefix), time.perf_counter()
+    cache.fill(range(len(examples)), [e.prompt_ids for e in examples])  # keys: positions in the example list
+    log(f"train.cache_teacher_prompts: the teacher scored the {len(examples)} training prompts in "
+        f"{time.perf_counter() - t0:.1f} s; their cache holds {need / 2**30:.2f} GiB (a common prefix of "
+        f"{len(prefix)} tokens kept once)")
+    return cache
 
 
 def _setup_locked(cfg: RunConfig, d: dd.Dist, m: Method, dtype: torch.dtype, ckpt: str | None, log, lock, *,
