@@ -1,6 +1,7 @@
 """The miniature's schedule under ``--workers``, replayed on a finished run's stage seconds.
 
-    python bench/schedule.py --report docs/mini/report.json [--workers 2] [--teacher-scaling 1.34]
+    python bench/schedule.py --report docs/mini/report.json [--workers 2] [--teacher-threads 1]
+        [--teacher-scaling 1.34] [--speedup gkd=1.2 --speedup rl=1.1 ...]
 
 ``distill.experiment.runner.run_parallel`` starts stages in graph order as their dependencies
 finish, at most ``workers`` at a time, a solo stage alone. This replays that rule on the recipe's
@@ -9,8 +10,10 @@ or polling, for the first teacher alone on every thread (``Recipe.teacher_solo``
 beside the others. The report's teacher seconds are taken as measured at the thread count it ran
 with (``--teacher-threads``: 1, or ``workers`` for a report of a solo teacher); the other count's are
 them times or divided by ``--teacher-scaling`` (its forward + backward's speed-up from one thread to
-two, BENCHMARKS.md, PF).
-Prints a table and one JSON line.
+two, BENCHMARKS.md, PF). ``--speedup BASE=X`` divides the seconds of every stage of that base name
+(``gkd``: gkd.s0, gkd.s1, ...) by X first: what the run would take with those stages X times faster
+(e.g. a speed-up that ``bench/stage_time.py`` measured, on a report written before it). Prints a
+table and one JSON line.
 """
 import argparse
 import dataclasses
@@ -50,10 +53,23 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--teacher-threads", type=int, default=1, help="threads the report's first teacher ran on")
     ap.add_argument("--teacher-scaling", type=float, default=1.34)
+    ap.add_argument("--speedup", action="append", default=[], metavar="BASE=X",
+                    help="divide the seconds of the stages of this base name by X (repeatable)")
     args = ap.parse_args()
     report = json.loads(Path(args.report).read_text())
     recipe = RECIPES[report["recipe"]["name"]]
     seconds = {k: float(v) for k, v in dict(report["stage_seconds"]).items()}
+    speedups = {}
+    for item in args.speedup:
+        base, _, x = item.partition("=")
+        try:
+            speedups[base] = float(x)
+        except ValueError:
+            raise SystemExit(f"--speedup {item!r}: expected BASE=FACTOR, e.g. gkd=1.2") from None
+        if speedups[base] <= 0 or not any(k.split(".", 1)[0] == base for k in seconds):
+            raise SystemExit(f"--speedup {item!r}: a factor > 0 for a stage base name of the report "
+                             f"({sorted({k.split('.', 1)[0] for k in seconds})})")
+    seconds = {k: v / speedups.get(k.split(".", 1)[0], 1.0) for k, v in seconds.items()}
     teacher = f"teacher.t{recipe.primary_teacher_seed}"
     measured = seconds[teacher]
     at = ({1: measured, args.workers: measured / args.teacher_scaling} if args.teacher_threads == 1
@@ -66,12 +82,12 @@ def main() -> None:
             secs = dict(seconds, **{teacher: at[args.workers if solo else 1]})
             rows.append((solo, secs[teacher], replay(nodes, secs, args.workers)))
     print(f"{args.report}: {len(seconds)} stages, {args.workers} workers, the run's wall time "
-          f"{report.get('wall_seconds', float('nan')):.0f} s")
+          f"{report.get('wall_seconds', float('nan')):.0f} s" + (f"; speed-ups {speedups}" if speedups else ""))
     print("| first teacher | its seconds | replayed wall s |\n|---|---|---|")
     for solo, ts, wall in rows:
         print(f"| {'alone on every thread' if solo else 'one thread, beside the others'} | {ts:.0f} | {wall:.0f} |")
     print(json.dumps({"bench": "schedule", "report": args.report, "workers": args.workers,
-                      "teacher_scaling": args.teacher_scaling,
+                      "teacher_scaling": args.teacher_scaling, "speedups": speedups,
                       "wall": {"solo": rows[0][2], "beside": rows[1][2]}, "measured_wall": report.get("wall_seconds")}))
 
 

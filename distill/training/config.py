@@ -156,10 +156,10 @@ class TrainConfig:
     rollout, and afterwards only the completions go through it (distill/training/teacher_prompts.py). The teacher's
     floats change by reduction order (~1e-6), hence off by default; needs an unsharded teacher."""
     cache_teacher_prompts: bool = False
-    """With a teacher: each training example's prompt goes through the teacher once, its K/V kept for the run, and
-    every step runs only the completions against them (distill/training/teacher_prompts.py, ``PromptCache``). Memory:
-    K/V of every prompt token of the examples met (the log states the estimate); floats change by reduction order,
-    hence off by default; needs an unsharded teacher."""
+    """With a teacher: every training example's prompt goes through the teacher once, when the run starts, its K/V
+    kept for the run, and every step runs only the completions against them (distill/training/teacher_prompts.py,
+    ``PromptCache``). Memory: K/V of every training prompt's tokens (the log states the size); floats change by
+    reduction order, hence off by default; needs an unsharded teacher."""
     share_prefix: bool = False
     """The teacher's and the student's training forwards compute the tokens that every row of a micro-batch
     begins with (the system prompt) once, and each row's rest against their keys (``CausalLM.hidden_states``):

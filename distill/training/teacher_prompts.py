@@ -21,8 +21,8 @@ needs a teacher whose forward runs no collectives (not FSDP-sharded) on the CPU,
 thread has a core of its own to run on.
 
 ``PromptCache`` (``train.cache_teacher_prompts``) keeps each training example's prompt K/V for the
-run, so that after the first epoch the teacher runs only the completions; its class docstring says
-what it holds and costs.
+run, computed when it starts, so that every step runs only the completions through the teacher; its
+class docstring says what it holds and costs.
 """
 from __future__ import annotations
 

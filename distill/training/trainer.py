@@ -264,7 +264,7 @@ def setup(cfg: RunConfig, *, resume: str | None = None, overwrite: bool = False,
                              + " and ".join(why))
     if cfg.train.cache_teacher_prompts and m.needs_teacher and cfg.model.teacher_fsdp and d.enabled:
         raise ValueError("train.cache_teacher_prompts=true needs an unsharded teacher: its teacher is FSDP-sharded "
-                         "(model.teacher_fsdp), and the ranks meet different new prompts")
+                         "(model.teacher_fsdp), and the cache's forwards are not FSDP's")
     if cfg.sampling.cuda_graph and d.device.type != "cuda":
         raise ValueError(f"sampling.cuda_graph=true needs a CUDA device, the run's device is {d.device} "
                          "(leave it unset: CUDA graphs are on exactly when the device is CUDA)")
