@@ -4,7 +4,7 @@
         [--teacher-scaling 1.34] [--speedup gkd=1.2 --speedup rl=1.1 ...]
 
 ``distill.experiment.runner.run_parallel`` starts stages in graph order as their dependencies
-finish, at most ``workers`` at a time, a solo stage alone. This replays that rule on the recipe's
+finish, at most ``workers`` at a time, a solo stage alone (``runner.to_start``). This replays that rule on the recipe's
 stage graph with each stage taking the seconds the report records (``stage_seconds``), no start-up
 or polling, for the first teacher alone on every thread (``Recipe.teacher_solo``) and on one thread
 beside the others. The report's teacher seconds are taken as measured at the thread count it ran
@@ -25,24 +25,21 @@ import _common  # noqa: F401  (puts the repository root on sys.path)
 
 from distill.experiment.graph import stage_graph
 from distill.experiment.recipes import RECIPES
+from distill.experiment.runner import to_start
 
 
 def replay(nodes, seconds: dict[str, float], workers: int) -> float:
-    """The wall seconds of ``nodes`` (graph order; ``Node.deps``, ``Node.solo``) under the runner's rule."""
+    """The wall seconds of ``nodes`` (graph order) under the runner's rule (``runner.to_start``)."""
     t, done, running, pending = 0.0, set(), {}, list(nodes)
+    by_name = {n.name: n for n in nodes}
     while pending or running:
-        ready = [n for n in pending if all(d in done for d in n.deps)]
-        while ready and not any(solo for _, solo in running.values()):
-            node = ready[0]
-            if (running and node.solo) or len(running) >= workers:
-                break
-            ready.pop(0)
+        for node in to_start(pending, done, [by_name[r] for r in running], workers):
             pending.remove(node)
-            running[node.name] = (t + seconds.get(node.name, 0.0), node.solo)
+            running[node.name] = t + seconds.get(node.name, 0.0)
         if not running:
             raise RuntimeError(f"stages {[n.name for n in pending]} wait for stages that are not in the report")
-        name = min(running, key=lambda k: running[k][0])
-        t = running.pop(name)[0]
+        name = min(running, key=running.get)
+        t = running.pop(name)
         done.add(name)
     return t
 

@@ -29,7 +29,7 @@ from planning_eval.files import DirectoryLock
 from planning_eval.loaders import write_json as _write_json
 
 __all__ = ["Node", "HEARTBEAT_SECONDS", "write_json", "digest", "finished", "run_stage", "select", "check_folder",
-           "run_serial", "run_parallel", "add_wall", "folder_lock"]
+           "run_serial", "to_start", "run_parallel", "add_wall", "folder_lock"]
 
 HEARTBEAT_SECONDS = 5.0  # how often a running stage records its time so far (a killed attempt still counts)
 _NOT_OUTPUT = ("seconds", "attempts", "threads", "recipe", "fields", "deps")  # a result's bookkeeping
@@ -234,6 +234,23 @@ def _reused(out: Path, recipe: Recipe, nodes: list[Node], log) -> dict:
     return results
 
 
+def to_start(pending: list[Node], done, running: list[Node], workers: int) -> list[Node]:
+    """The nodes of ``pending`` (graph order) that ``run_parallel`` starts now, beside ``running``:
+    those whose dependencies are all in ``done``, in graph order, up to ``workers`` running at once; a
+    solo node starts only when nothing runs, and nothing starts beside it."""
+    if any(n.solo for n in running):
+        return []
+    chosen, busy = [], len(running)
+    for node in (n for n in pending if all(d in done for d in n.deps)):
+        if (busy and node.solo) or busy >= workers:
+            break
+        chosen.append(node)
+        busy += 1
+        if node.solo:
+            break
+    return chosen
+
+
 def run_parallel(recipe: Recipe, out: Path, nodes: list[Node], log, workers: int, threads: int) -> dict:
     """Each node in a child process once its dependencies are done, at most ``workers`` at a time,
     with ``threads // workers`` threads each; a solo node runs alone with all ``threads``."""
@@ -246,13 +263,7 @@ def run_parallel(recipe: Recipe, out: Path, nodes: list[Node], log, workers: int
     (out / "logs").mkdir(exist_ok=True)
     try:
         while pending or running:
-            ready = [n for n in pending if all(d in results for d in n.deps)]
-            # in graph order; a solo node waits for the running ones to end, and nothing starts beside it
-            while ready and not failed and not any(by_name[r].solo for r in running):
-                node = ready[0]
-                if (running and node.solo) or len(running) >= workers:
-                    break
-                ready.pop(0)
+            for node in ([] if failed else to_start(pending, results, [by_name[r] for r in running], workers)):
                 pending.remove(node)
                 running[node.name] = _start(out, node, threads if node.solo else max(1, threads // workers), env, log)
             if not running:

@@ -46,14 +46,20 @@ class PromptScores:
     hidden: torch.Tensor  # (B, P, K) final-norm hidden states, left-padded like the cache
 
 
+def _kv_cache(teacher, batch: int, length: int) -> KVCache:
+    """An empty ``rollout.KVCache`` for ``teacher``: ``batch`` rows of ``length`` slots, its dtype and device."""
+    param = next(teacher.parameters())
+    num_layers, num_kv, head_dim = teacher.kv_layout()
+    return KVCache(num_layers, batch, length, num_kv, head_dim, dtype=param.dtype, device=param.device)
+
+
 def score_prompts(teacher, prompts: list[list[int]], room: int, pad_token_id: int) -> PromptScores:
     """The teacher's cached forward over ``prompts`` (B lists, any lengths), leaving ``room`` cache
     slots for what follows them. Call under ``torch.no_grad()``."""
     param = next(teacher.parameters())
     ids, valid = (t.to(param.device) for t in left_pad(prompts, pad_token_id))  # (B, P)
     B, P = ids.shape
-    num_layers, num_kv, head_dim = teacher.kv_layout()
-    cache = KVCache(num_layers, B, P + room, num_kv, head_dim, dtype=param.dtype, device=param.device)
+    cache = _kv_cache(teacher, B, P + room)
     cache.open(valid)
     positions = (valid.long().cumsum(-1) - 1).clamp(min=0)  # (B, P): 0 at each row's first real token
     hidden = teacher(ids, position_ids=positions, cache=cache, return_hidden=True)  # (B, P, K)
@@ -174,11 +180,6 @@ class PromptCache:
         held = sum(k.nbytes + v.nbytes + h.nbytes for _, k, v, h in self._entries.values())
         return held + (sum(t.nbytes for t in self._prefix_kv) if self._prefix_kv is not None else 0)
 
-    def _layout(self, batch: int, length: int) -> KVCache:
-        param = next(self.teacher.parameters())
-        num_layers, num_kv, head_dim = self.teacher.kv_layout()
-        return KVCache(num_layers, batch, length, num_kv, head_dim, dtype=param.dtype, device=param.device)
-
     def _check(self, example: int, prompt: tuple[int, ...]) -> bool:
         """Whether ``example`` has an entry, which must be of ``prompt``."""
         entry = self._entries.get(example)
@@ -212,7 +213,7 @@ class PromptCache:
             self._prefix_kv = (scored.cache.k[:, 0], scored.cache.v[:, 0])  # (L, Hkv, S, D)
         rests = [p[S:] for _, p in group]
         B, t = len(group), max(len(r) for r in rests)
-        cache = self._layout(B, S + t)
+        cache = _kv_cache(self.teacher, B, S + t)
         if S:
             cache.open(torch.ones(B, S, dtype=torch.bool, device=param.device))
             cache.k[:, :, :, :S], cache.v[:, :, :, :S] = (x[:, None] for x in self._prefix_kv)
@@ -242,7 +243,7 @@ class PromptCache:
         entries = [self._entries[e] for e in examples]
         param, S = next(self.teacher.parameters()), len(self.prefix)
         B, P = len(entries), max(len(p) for p in prompts)
-        cache = self._layout(B, P + max(room, 1))
+        cache = _kv_cache(self.teacher, B, P + max(room, 1))
         valid = torch.zeros(B, P, dtype=torch.bool, device=param.device)
         hidden = torch.zeros(B, P, self.teacher.config.hidden_size, dtype=param.dtype, device=param.device)
         for b, (ids, _, _, h) in enumerate(entries):

@@ -291,11 +291,10 @@ def _prompt_cache(cfg: RunConfig, teacher: CausalLM | None, tokenizer, examples:
     if not (cfg.train.cache_teacher_prompts and teacher is not None):
         return None
     prefix = teacher_prompts.common_prefix(e.prompt_ids for e in examples)
-    need = teacher_prompts.cache_bytes(teacher, [len(e.prompt_ids) for e in examples], len(prefix))
     cache, t0 = teacher_prompts.PromptCache(teacher, pad_token_id(tokenizer), prefix), time.perf_counter()
     cache.fill(range(len(examples)), [e.prompt_ids for e in examples])  # keys: positions in the example list
     log(f"train.cache_teacher_prompts: the teacher scored the {len(examples)} training prompts in "
-        f"{time.perf_counter() - t0:.1f} s; their cache holds {need / 2**30:.2f} GiB (a common prefix of "
+        f"{time.perf_counter() - t0:.1f} s; their cache holds {cache.nbytes() / 2**30:.2f} GiB (a common prefix of "
         f"{len(prefix)} tokens kept once)")
     return cache
 
@@ -467,17 +466,16 @@ def start_teacher_prompts(run: Run, mbs: list[list[Row]]):
     micro-batch's prompts, started in a background thread (distill/training/teacher_prompts.py); with
     ``train.cache_teacher_prompts``: the same from the run's prompt cache, computed when asked for; else None."""
     cfg = run.cfg
-    if run.prompt_cache is not None:
-        batches = [[(r.example, list(run.examples[r.example].prompt_ids)) for r in mb] for mb in mbs]
-        rooms = [max(max(cfg.sampling.max_new_tokens, len(run.examples[r.example].answer_ids)) for r in mb)
-                 for mb in mbs]
-        return teacher_prompts.from_cache(run.prompt_cache, batches, rooms)
-    if not (cfg.train.overlap_teacher_prompts and run.teacher is not None and any(r.on_policy for mb in mbs
-                                                                                  for r in mb)):
+    overlap = (cfg.train.overlap_teacher_prompts and run.teacher is not None
+               and any(r.on_policy for mb in mbs for r in mb))
+    if run.prompt_cache is None and not overlap:
         return None
     prompts = [[list(run.examples[r.example].prompt_ids) for r in mb] for mb in mbs]
     rooms = [max(max(cfg.sampling.max_new_tokens, len(run.examples[r.example].answer_ids)) for r in mb)
              for mb in mbs]
+    if run.prompt_cache is not None:
+        batches = [list(zip((r.example for r in mb), ps)) for mb, ps in zip(mbs, prompts)]
+        return teacher_prompts.from_cache(run.prompt_cache, batches, rooms)
     return teacher_prompts.start(run.teacher, prompts, rooms, run.pad)
 
 
