@@ -1,7 +1,8 @@
 """The shared-prefix training forward (``CausalLM.hidden_states(share_prefix=True)``): a prefix that
 every row begins with is computed once; the hidden states and every gradient equal the rows' full
 forward (a float64 model, whose norms still normalise in float32 as HF's do, then float32), with
-right padding, gradient checkpointing and rows that share a long prefix, one token or nothing."""
+right padding, gradient checkpointing and rows that share a long prefix, one token or nothing; the
+pad tokens are not computed at all."""
 import pytest
 import torch
 
@@ -41,7 +42,8 @@ def _grads(model, ids, attn, share: bool):
     return h.detach(), {n: p.grad.clone() for n, p in model.named_parameters()}
 
 
-@pytest.mark.parametrize("prefix_len,lengths", [(12, [5, 9, 3]), (1, [4, 4]), (20, [1, 6]), (0, [7, 5, 2])])
+@pytest.mark.parametrize("prefix_len,lengths", [(12, [5, 9, 3]), (1, [4, 4]), (20, [1, 6]), (0, [7, 5, 2]),
+                                                (9, [0, 6, 2]), (5, [3, 0, 0, 8])])
 def test_equal_to_the_full_forward_float64(prefix_len, lengths):
     model = _model()
     ids, attn = _batch(prefix_len, lengths)
@@ -66,17 +68,28 @@ def test_float32_and_gradient_checkpointing():
         _close(g_shared[name], g_full[name], 1e-5, name)
 
 
-def test_the_prefix_is_really_shared(monkeypatch):
-    """The embedding sees the prefix once: 1 * P + B * S tokens, not B * T."""
+def test_the_prefix_is_really_shared_and_pads_are_skipped():
+    """The embedding and every MLP see the prefix once and each row's valid rest: P + sum of the rests'
+    lengths tokens, not B * T; the pad positions of the output are 0."""
     model = _model()
     ids, attn = _batch(16, [3, 5, 4])
-    seen = []
+    seen, mlp = [], []
     model.embed_tokens.register_forward_hook(lambda mod, inp, out: seen.append(inp[0].numel()))
-    model.hidden_states(ids, attn, share_prefix=True)
-    assert sum(seen) == 16 + 3 * 5
+    model.layers[1].mlp.register_forward_hook(lambda mod, inp, out: mlp.append(inp[0].shape[:-1].numel()))
+    h = model.hidden_states(ids, attn, share_prefix=True)
+    assert sum(seen) == sum(mlp) == 16 + 3 + 5 + 4
+    assert h[~attn.bool()].abs().max() == 0
     seen.clear()
     model.hidden_states(ids, attn)
     assert sum(seen) == ids.numel()
+
+
+def test_rows_that_are_only_the_prefix_take_the_plain_path():
+    """Padded rows that add nothing to their common prefix leave no rest to pack: the rows in full."""
+    model = _model()
+    ids, attn = _batch(6, [0, 0])
+    ids, attn = torch.cat([ids, torch.zeros(2, 3, dtype=torch.long)], 1), torch.cat([attn, torch.zeros(2, 3, dtype=torch.long)], 1)
+    torch.testing.assert_close(model.hidden_states(ids, attn, share_prefix=True), model.hidden_states(ids, attn))
 
 
 def test_left_padding_or_one_row_takes_the_plain_path():

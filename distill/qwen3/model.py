@@ -106,17 +106,28 @@ class Attention(nn.Module):
             k, v, mask = cache.update(self.layer_idx, k, v)  # (B, Hkv, S, D), mask (B, 1, T, S)
         return _decode_linear(self.o_proj, self._attend(q, k, v, mask, mask is None, T), scratch)
 
-    def forward_shared(self, xp, xs, rope_p, rope_s, mask_s):
-        """Attention of a shared prefix xp (1, P, H) and the rows' suffixes xs (B, S, H): the prefix
-        attends causally to itself, each suffix to the whole prefix (its keys computed once) and
-        causally to itself (``mask_s`` (1, 1, S, P + S)). Returns both outputs."""
+    def forward_shared(self, xp, xs, rope_p, rope_s, mask_s, lens):
+        """Attention of a shared prefix xp (1, P, H) and the rows' packed rests xs (1, N, H), row b's
+        ``lens[b]`` tokens after row b - 1's (N = sum(lens)): the prefix attends causally to itself,
+        each row's rest to the whole prefix (its keys computed once) and causally to itself
+        (``mask_s`` (S, P + S) for S >= max(lens): the whole prefix, then causal; row b reads its
+        top-left (lens[b], P + lens[b]) block). Returns both outputs, (1, P, H) and (1, N, H)."""
         qp, kp, vp = self.project(xp, *rope_p)
         qs, ks, vs = self.project(xs, *rope_s)
-        B, P, S = xs.shape[0], xp.shape[1], xs.shape[1]
-        k = torch.cat([kp.expand(B, -1, -1, -1), ks], dim=2)  # (B, Hkv, P + S, D)
-        v = torch.cat([vp.expand(B, -1, -1, -1), vs], dim=2)
-        return self.o_proj(self._attend(qp, kp, vp, None, True, P)), self.o_proj(self._attend(qs, k, v, mask_s,
-                                                                                              False, S))
+        yp = self._attend(qp, kp, vp, None, True, xp.shape[1])  # (1, P, Hq * D)
+        group = self.n_heads // self.n_kv
+        if group > 1:  # the rows' calls on expanded heads: the same outputs (the K/V gradients summed in another
+            # order), and the CPU kernel's GQA backward of one row is ~3x slower at 2 threads (BENCHMARKS.md, PF)
+            kp, vp, ks, vs = (t.repeat_interleave(group, dim=1) for t in (kp, vp, ks, vs))
+        P, ys, off = xp.shape[1], [], 0
+        for n in lens:
+            if n:
+                rest = slice(off, off + n)
+                k, v = torch.cat([kp, ks[:, :, rest]], dim=2), torch.cat([vp, vs[:, :, rest]], dim=2)  # (1, Hq, P + n, D)
+                y = F.scaled_dot_product_attention(qs[:, :, rest], k, v, attn_mask=mask_s[None, None, :n, :P + n])
+                ys.append(y.transpose(1, 2).reshape(1, n, self.n_heads * self.head_dim))
+                off += n
+        return self.o_proj(yp), self.o_proj(torch.cat(ys, dim=1))
 
     def _attend(self, q, k, v, mask, is_causal: bool, T: int) -> torch.Tensor:
         """SDPA of q (B, Hq, T, D) over k, v (B, Hkv, S, D) -> (B, T, Hq * D)."""
@@ -163,20 +174,21 @@ class DecoderLayer(nn.Module):
         self.post_attention_layernorm = RMSNorm(cfg.hidden_size, cfg.rms_norm_eps)
 
     def forward(self, x, cos, sin, mask, cache=None, prefix=None):
-        """x (B, T, H) at rotary cos/sin; ``prefix``: (xp, cos_p, sin_p) of a prefix that every row of
-        x follows (``mask`` then (1, 1, T, P + T)): returns the prefix's and the rows' outputs."""
+        """x (B, T, H) at rotary cos/sin; ``prefix``: (xp, cos_p, sin_p, lens) of a prefix that every
+        row follows, x then the rows' packed rests (1, sum(lens), H) and ``mask`` the (S, P + S) mask of
+        ``Attention.forward_shared``: returns the prefix's and the rests' outputs."""
         if prefix is not None:
-            return self._forward_shared(prefix[0], x, prefix[1:], (cos, sin), mask)
+            return self._forward_shared(prefix[0], x, prefix[1:3], (cos, sin), mask, prefix[3])
         scratch = getattr(cache, "scratch", None)
         if _fast_cached(x, scratch, cache):
             return self._forward_cached_cpu(x, cos, sin, cache, scratch)
         x = x + self.self_attn(self.input_layernorm(x), cos, sin, mask, cache)
         return x + self.mlp(self.post_attention_layernorm(x), scratch)
 
-    def _forward_shared(self, xp, xs, rope_p, rope_s, mask_s):
-        """The block over a shared prefix xp (1, P, H) and the rows' suffixes xs (B, S, H)."""
+    def _forward_shared(self, xp, xs, rope_p, rope_s, mask_s, lens):
+        """The block over a shared prefix xp (1, P, H) and the rows' packed rests xs (1, sum(lens), H)."""
         yp, ys = self.self_attn.forward_shared(self.input_layernorm(xp), self.input_layernorm(xs), rope_p, rope_s,
-                                               mask_s)
+                                               mask_s, lens)
         xp, xs = xp + yp, xs + ys
         return xp + self.mlp(self.post_attention_layernorm(xp)), xs + self.mlp(self.post_attention_layernorm(xs))
 
@@ -335,29 +347,39 @@ class CausalLM(nn.Module):
                 x = layer(x, cos, sin, mask, cache)
         return self.norm(x)
 
-    def _run_shared(self, input_ids: torch.Tensor, position_ids: torch.Tensor, P: int) -> torch.Tensor:
-        """The layers over rows whose first P tokens agree: the prefix once, each row's rest against
-        its keys. The same outputs as the rows in full (float rounding aside), in B * (T - P) + P tokens."""
+    def _run_shared(self, input_ids: torch.Tensor, position_ids: torch.Tensor, valid: torch.Tensor,
+                    P: int) -> torch.Tensor:
+        """The layers over right-padded rows whose first P tokens agree: the prefix once, and each row's
+        valid rest packed with the others' into one sequence (no pad token is computed), attending to
+        the prefix's keys and causally to itself. The same outputs at valid positions as the rows in
+        full (float rounding aside), in P + (valid tokens after the prefix) tokens; pad positions are 0."""
         B, T = input_ids.shape
-        S = T - P
-        xp, xs = self.embed_tokens(input_ids[:1, :P]), self.embed_tokens(input_ids[:, P:])  # (1, P, H), (B, S, H)
+        rest = valid.clone()
+        rest[:, :P] = False  # (B, T): the tokens each row adds to the prefix, row-major when packed
+        lens = tuple(int(n) for n in rest.sum(1).tolist())
+        where = rest.nonzero(as_tuple=True)
+        xp, xs = self.embed_tokens(input_ids[:1, :P]), self.embed_tokens(input_ids[where][None])  # (1, P, H), (1, N, H)
         cos_p, sin_p = self._rope(position_ids[:1, :P], xp.dtype)
-        cos_s, sin_s = self._rope(position_ids[:, P:], xs.dtype)
+        cos_s, sin_s = self._rope(position_ids[where][None], xs.dtype)
+        S = max(lens)
         idx = torch.arange(S, device=input_ids.device)
         mask = torch.cat([torch.ones(S, P, dtype=torch.bool, device=input_ids.device), idx[None, :] <= idx[:, None]],
-                         dim=1)[None, None]  # (1, 1, S, P + S): the whole prefix, then causal
+                         dim=1)  # (S, P + S): the whole prefix, then causal
         for layer in self.layers:
             if self.gradient_checkpointing and self.training and torch.is_grad_enabled():
-                xp, xs = checkpoint(layer, xs, cos_s, sin_s, mask, None, (xp, cos_p, sin_p), use_reentrant=False)
+                xp, xs = checkpoint(layer, xs, cos_s, sin_s, mask, None, (xp, cos_p, sin_p, lens), use_reentrant=False)
             else:
-                xp, xs = layer(xs, cos_s, sin_s, mask, None, (xp, cos_p, sin_p))
-        return torch.cat([self.norm(xp).expand(B, -1, -1), self.norm(xs)], dim=1)
+                xp, xs = layer(xs, cos_s, sin_s, mask, None, (xp, cos_p, sin_p, lens))
+        hs = self.norm(xs)[0]  # (N, H)
+        out = hs.new_zeros(B, T, hs.shape[-1]).index_put(where, hs)  # (B, T, H), 0 at the prefix and the pads
+        return torch.cat([self.norm(xp).expand(B, -1, -1), out[:, P:]], dim=1)
 
     def hidden_states(self, input_ids: torch.Tensor, attention_mask: torch.Tensor | None = None,
                       position_ids: torch.Tensor | None = None, *, share_prefix: bool = False) -> torch.Tensor:
         """Final-norm hidden states (B, T, H) for input_ids (B, T); see the module docstring.
         ``share_prefix``: rows right-padded (or not padded) whose first tokens agree (a shared system
-        prompt) compute that prefix once (``_run_shared``); positions must be the mask's."""
+        prompt) compute that prefix once and skip their pad tokens (``_run_shared``; pad positions are
+        then 0); positions must be the mask's."""
         self._check_ids(input_ids)
         B, T = input_ids.shape
         mask, positions_given = None, position_ids is not None
@@ -371,8 +393,8 @@ class CausalLM(nn.Module):
             if right_padded and share_prefix and not positions_given and B > 1:
                 same = ((input_ids == input_ids[:1]).all(0) & valid.all(0)).long().cumprod(0)  # (T,)
                 P = min(int(same.sum()), T - 1)
-                if P > 0:
-                    return self._run_shared(input_ids, position_ids, P)
+                if P > 0 and bool(valid[:, P:].any()):
+                    return self._run_shared(input_ids, position_ids, valid, P)
             if right_padded:
                 # Every row is a valid prefix (right padding or none): causal attention alone never
                 # lets a valid query see a pad key, so the fast is_causal kernel gives the same

@@ -162,9 +162,10 @@ class TrainConfig:
     reduction order, hence off by default; needs an unsharded teacher."""
     share_prefix: bool = False
     """The teacher's and the student's training forwards compute the tokens that every row of a micro-batch
-    begins with (the system prompt) once, and each row's rest against their keys (``CausalLM.hidden_states``):
-    B * (T - P) + P tokens instead of B * T. The floats change by reduction order (~1e-6); off by default
-    as the masked attention it needs is unmeasured on GPUs (the miniature turns it on: docs/mini/README.md)."""
+    begins with (the system prompt) once, and each row's valid rest, packed with the others' and no pad token,
+    against their keys (``CausalLM.hidden_states``): P + the rests' tokens instead of B * T. The floats change
+    by reduction order (~1e-6); off by default as the per-row masked attention it needs is unmeasured on GPUs
+    (the miniature turns it on: docs/mini/README.md)."""
     preempt_signals: tuple[str, ...] = ("SIGTERM", "SIGUSR1")
     """Signals that end the run after the step in flight, with a resumable checkpoint and exit status 75
     (distill/training/preemption.py; what schedulers send before a kill); empty: their default actions."""
