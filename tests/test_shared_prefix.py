@@ -88,7 +88,8 @@ def test_rows_that_are_only_the_prefix_take_the_plain_path():
     """Padded rows that add nothing to their common prefix leave no rest to pack: the rows in full."""
     model = _model()
     ids, attn = _batch(6, [0, 0])
-    ids, attn = torch.cat([ids, torch.zeros(2, 3, dtype=torch.long)], 1), torch.cat([attn, torch.zeros(2, 3, dtype=torch.long)], 1)
+    pads = torch.zeros(2, 3, dtype=torch.long)
+    ids, attn = torch.cat([ids, pads], 1), torch.cat([attn, pads], 1)
     torch.testing.assert_close(model.hidden_states(ids, attn, share_prefix=True), model.hidden_states(ids, attn))
 
 

@@ -123,7 +123,8 @@ class Attention(nn.Module):
         for n in lens:
             if n:
                 rest = slice(off, off + n)
-                k, v = torch.cat([kp, ks[:, :, rest]], dim=2), torch.cat([vp, vs[:, :, rest]], dim=2)  # (1, Hq, P + n, D)
+                k = torch.cat([kp, ks[:, :, rest]], dim=2)  # (1, Hq, P + n, D)
+                v = torch.cat([vp, vs[:, :, rest]], dim=2)
                 y = F.scaled_dot_product_attention(qs[:, :, rest], k, v, attn_mask=mask_s[None, None, :n, :P + n])
                 ys.append(y.transpose(1, 2).reshape(1, n, self.n_heads * self.head_dim))
                 off += n
