@@ -1,7 +1,7 @@
 """The miniature's schedule under ``--workers``, replayed on a finished run's stage seconds.
 
     python bench/schedule.py --report docs/mini/report.json [--workers 2] [--teacher-threads 1]
-        [--teacher-scaling 1.34] [--speedup gkd=1.2 --speedup rl=1.1 ...]
+        [--teacher-scaling 1.09] [--speedup gkd=1.2 --speedup rl=1.1 ...]
 
 ``distill.experiment.runner.run_parallel`` starts stages in graph order as their dependencies
 finish, at most ``workers`` at a time, a solo stage alone (``runner.to_start``). This replays that rule on the recipe's
@@ -49,7 +49,7 @@ def main() -> None:
     ap.add_argument("--report", default="docs/mini/report.json")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--teacher-threads", type=int, default=1, help="threads the report's first teacher ran on")
-    ap.add_argument("--teacher-scaling", type=float, default=1.34)
+    ap.add_argument("--teacher-scaling", type=float, default=1.09)
     ap.add_argument("--speedup", action="append", default=[], metavar="BASE=X",
                     help="divide the seconds of the stages of this base name by X (repeatable)")
     args = ap.parse_args()

@@ -11,7 +11,10 @@ against its keys (``CausalLM.hidden_states(share_prefix=True)``). For tiny-teach
 (``distill.training.data.collate``), the seconds of one forward + backward of a loss over the answer
 tokens, ``whole`` and ``shared`` interleaved round by round, best of ``--rounds`` (three batches each).
 ``--compile`` adds ``torch.compile`` of the whole form (its compile time apart; one batch shape, so
-one compilation; a run sees a shape per padded length). Prints a table and last one JSON line.
+one compilation; a run sees a shape per padded length). Then one row's attention call of the shared
+form, forward + backward, with the tiny student's grouped heads (2 query heads on 1 K/V head) and with
+the K/V heads expanded, as the model runs it (a row of 226 tokens after a prefix of 274; best of 20).
+Prints the tables and last one JSON line.
 """
 from __future__ import annotations
 
@@ -43,6 +46,29 @@ def _time(fn, batches) -> float:
         h = fn(tokens, attn)
         h[:, :-1][comp[:, 1:]].float().pow(2).mean().backward()
     return (time.perf_counter() - t) / len(batches)
+
+
+def _row_attention(grouped: bool, rounds: int = 20) -> float:
+    """Seconds of one row's forward + backward attention call (distill.qwen3.model.Attention.forward_shared)."""
+    import torch
+    import torch.nn.functional as F
+
+    P, n, D, Hq = 274, 226, 32, 2
+    idx = torch.arange(n)
+    mask = torch.cat([torch.ones(n, P, dtype=torch.bool), idx[None, :] <= idx[:, None]], dim=1)[None, None]
+    g, best = torch.Generator().manual_seed(0), float("inf")
+    for _ in range(rounds):
+        q = torch.randn(1, Hq, n, D, generator=g).requires_grad_()
+        k, v = (torch.randn(1, 1, P + n, D, generator=g).requires_grad_() for _ in range(2))
+        t = time.perf_counter()
+        if grouped:
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, enable_gqa=True)
+        else:
+            ke, ve = k.repeat_interleave(Hq, 1), v.repeat_interleave(Hq, 1)
+            y = F.scaled_dot_product_attention(q, ke, ve, attn_mask=mask)
+        y.sum().backward()
+        best = min(best, time.perf_counter() - t)
+    return best
 
 
 def main(argv=None):
@@ -94,8 +120,12 @@ def main(argv=None):
         if args.compile:
             line += f" {best['compiled']:.3f} | {best['whole'] / best['compiled']:.2f}x | {compile_s:.0f} |"
         print(line)
+    row = {"grouped": _row_attention(True), "expanded": _row_attention(False)}
+    print(f"\none row's attention, forward + backward (ms): grouped heads {row['grouped'] * 1e3:.2f}, "
+          f"expanded {row['expanded'] * 1e3:.2f} ({row['grouped'] / row['expanded']:.2f}x)")
     print(json.dumps({"bench": "train_prefix", "device": device, "shared_tokens": shared_tokens,
-                      "columns": int(batches[0][0].shape[1]), "models": out}))
+                      "columns": int(batches[0][0].shape[1]), "models": out,
+                      "row_attention_ms": {k: round(v * 1e3, 3) for k, v in row.items()}}))
 
 
 if __name__ == "__main__":
