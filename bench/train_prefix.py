@@ -4,8 +4,9 @@
 
 The levers on the miniature's training step. Every GPT-Driver prompt begins with the same system message
 (256 of a row's ~500 tokens at the miniature's tokenizer), so with ``train.share_prefix`` the
-teacher's and the student's training forwards compute it once per micro-batch and each row's rest
-against its keys (``CausalLM.hidden_states(share_prefix=True)``). For tiny-teacher and tiny-student
+teacher's and the student's training forwards compute it once per micro-batch and each row's valid
+rest, packed with the others' (no pad token), against its keys
+(``CausalLM.hidden_states(share_prefix=True)``). For tiny-teacher and tiny-student
 (random weights), micro-batches of 8 rows of the mini recipe's data (mini-sized scenes, a BPE of
 1,024 tokens cutting numbers as the recipe does), laid out as the trainer lays them out
 (``distill.training.data.collate``), the seconds of one forward + backward of a loss over the answer
