@@ -12,9 +12,11 @@ repository, e.g. ``git archive <commit> | tar -x -C /tmp/before``. Within a roun
 alternates per stage (this tree first, then the baseline first for the next stage), so drift in the
 machine's speed falls on both; ``--parallel`` runs the two at the same time instead (one core each,
 for a VM whose speed drifts with its host's load). Extra ``--section.field=value`` arguments go to
-every run (e.g. fewer steps). Reported per run: the wall seconds of the process (start-up, data, checkpoints included),
-the mean logged step time, and the last logged loss, which must agree between the trees where the
-change is meant to leave results as they were. Prints a table and last one JSON line.
+every run (e.g. fewer steps). A stage is named after its config's last two folders (``gkd/s0``), with
+more of them where two configs would otherwise share a name. Reported per run: the wall seconds of
+the process (start-up, data, checkpoints included), the mean logged step time, and the last logged
+loss, which must agree between the trees where the change is meant to leave results as they were.
+Prints a table and last one JSON line.
 """
 import argparse
 import functools
@@ -113,6 +115,22 @@ def finish(tree: Path, out: Path, started: tuple, end: float) -> dict:
             "last_loss": steps[-1]["loss"] if steps else None, "dropped": dropped}
 
 
+def stage_names(paths: list[str]) -> list[str]:
+    """A name per run config: its last two folders (``gkd/s0`` for ``runs/mini/gkd/s0/run_config.json``),
+    with as many more of its folders as it takes to tell configs apart; the same file twice is refused."""
+    folders = [Path(p).resolve().parent.parts for p in paths]
+    for i, a in enumerate(folders):
+        for j in range(i):
+            if folders[j] == a:
+                raise SystemExit(f"--run-config {paths[j]} and {paths[i]} are the same run config")
+    depth = 2
+    while True:
+        names = ["/".join(f[-depth:]) for f in folders]
+        if len(set(names)) == len(names):
+            return names
+        depth += 1
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--run-config", action="append", required=True, help="a stage's run_config.json (repeatable)")
@@ -134,10 +152,10 @@ def main(argv=None):
             p.error(f"--baseline {args.baseline}: no train.py there (a checkout of the repository?)")
     results = {}
     flip = False
+    names = stage_names(args.run_config)
     for rnd in range(args.rounds):
-        for path in args.run_config:
+        for path, stage in zip(args.run_config, names):
             cfg = json.loads(Path(path).read_text())
-            stage = Path(path).parent.relative_to(Path(path).parent.parent.parent).as_posix()
             order = list(trees.items())[::-1] if flip else list(trees.items())
             flip = not flip
             outs = {name: work / f"{stage.replace('/', '.')}.{name.replace(' ', '_')}.r{rnd}" for name in trees}
