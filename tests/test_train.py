@@ -315,6 +315,25 @@ def test_inference_copy_only_when_the_method_samples(monkeypatch, fixture_data_d
         assert next(run.student.parameters()).dtype == torch.float32
 
 
+def test_setup_seeds_the_global_rngs(fixture_data_dir, tmp_path):
+    """Python's and numpy's global RNGs start from the run's seed, as torch's does (what rng_<rank>.pt then
+    saves); setup draws from neither."""
+    import random
+
+    import numpy as np
+
+    from distill.training import trainer
+
+    cfg = dataclasses.replace(tiny_cfg("sft", fixture_data_dir, str(tmp_path / "r")), seed=12345)
+    run = trainer.setup(cfg)
+    try:
+        assert random.random() == random.Random(12345).random()
+        assert np.random.rand() == np.random.RandomState(12345).rand()
+    finally:
+        if run.lock is not None:
+            run.lock.release()
+
+
 def test_evaluate_passes_cuda_graph(monkeypatch, sft_teacher_dir, synthetic_data_dir, tmp_path):
     """distill.evaluation.evaluate: generate_answers resolves cuda_graph (None: on for a CUDA model) for
     rollout.generate; evaluate_checkpoint and main hand theirs down unchanged."""

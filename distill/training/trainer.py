@@ -17,10 +17,12 @@ import contextlib
 import json
 import math
 import os
+import random
 import time
 import traceback
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 import losses
@@ -268,7 +270,11 @@ def setup(cfg: RunConfig, *, resume: str | None = None, overwrite: bool = False,
     if cfg.sampling.cuda_graph and d.device.type != "cuda":
         raise ValueError(f"sampling.cuda_graph=true needs a CUDA device, the run's device is {d.device} "
                          "(leave it unset: CUDA graphs are on exactly when the device is CUDA)")
+    # The run's own draws come from generators seeded per purpose (distill.training.batcher); the global
+    # RNGs are seeded too, so that code added to a run draws the same numbers each time (rng_<rank>.pt).
     torch.manual_seed(cfg.seed)
+    random.seed(cfg.seed)
+    np.random.seed(cfg.seed % 2**32)
     ckpt = _resume_checkpoint(cfg, resume)
     check_context_length(cfg, ckpt or cfg.model.student, m)
     log = print if d.is_main else (lambda *_: None)
