@@ -118,11 +118,11 @@ def finish(tree: Path, out: Path, started: tuple, end: float) -> dict:
 def stage_names(paths: list[str]) -> list[str]:
     """A name per run config: its last two folders (``gkd/s0`` for ``runs/mini/gkd/s0/run_config.json``),
     with as many more of its folders as it takes to tell configs apart; the same file twice is refused."""
-    folders = [Path(p).resolve().parent.parts for p in paths]
-    for i, a in enumerate(folders):
-        for j in range(i):
-            if folders[j] == a:
-                raise SystemExit(f"--run-config {paths[j]} and {paths[i]} are the same run config")
+    folders, seen = [Path(p).resolve().parent.parts for p in paths], {}
+    for path, folder in zip(paths, folders):
+        if folder in seen:
+            raise SystemExit(f"--run-config {seen[folder]} and {path} are the same run config")
+        seen[folder] = path
     depth = 2
     while True:
         names = ["/".join(f[-depth:]) for f in folders]

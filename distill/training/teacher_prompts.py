@@ -31,7 +31,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 
 import torch
 
-from rollout import KVCache, left_pad
+from rollout import KVCache, left_pad, shared_prefix_length
 
 __all__ = ["PromptScores", "start", "score_prompts", "hidden_states", "PromptCache", "common_prefix", "cache_bytes",
            "from_cache"]
@@ -121,13 +121,8 @@ def common_prefix(prompts) -> tuple[int, ...]:
     prompts = [tuple(p) for p in prompts]
     if not prompts:
         return ()
-    first, n = prompts[0], min(len(p) for p in prompts) - 1
-    for p in prompts[1:]:
-        k = 0
-        while k < n and p[k] == first[k]:
-            k += 1
-        n = k
-    return first[:max(n, 0)]
+    n = shared_prefix_length(prompts, minimum=1) if len(prompts) > 1 else len(prompts[0]) - 1
+    return prompts[0][:max(n, 0)]
 
 
 def cache_bytes(teacher, prompt_lengths, prefix: int = 0) -> int:
